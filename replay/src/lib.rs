@@ -1,0 +1,27 @@
+//! The deterministic world of magma-lake: the seven scenarios of the paper,
+//! the task generator, physics, perturbations, the one transition function,
+//! the validity and success oracles, state hashing and replay.
+//!
+//! Invariants: no I/O, no clock, no OS randomness; every random draw comes
+//! from a seed recorded in the task spec.
+
+pub mod data;
+pub mod episode;
+pub mod generator;
+pub mod hash;
+pub mod interface;
+pub mod perturb;
+pub mod physics;
+pub mod rng;
+pub mod scenario;
+pub mod scenarios;
+pub mod text;
+pub mod world;
+
+pub use data::{Data, DataError};
+pub use episode::{StageVerdict, StepOutcome, StepRecord, STAGE_STEPS_SLACK};
+pub use interface::{CanonCall, Interface};
+pub use perturb::{PerturbFamily, Perturbation};
+pub use rng::Rng;
+pub use scenario::{GenOptions, Scenario};
+pub use world::{replay, scenario_info, ScenarioInfo, TaskSpec, World};

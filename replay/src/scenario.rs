@@ -1,0 +1,126 @@
+//! The contract every scenario implements. A scenario owns its physical and
+//! symbolic world `w`, its latent task `z = (goal, rules)` and its observed
+//! attributes `k`; the generic `Episode` owns the turn chronology, stage
+//! bookkeeping, step budgets and the failure taxonomy, so all scenarios
+//! share one transition function.
+
+use std::fmt::Debug;
+
+use magma_schemas::{Feedback, ScenarioId, ToolSpec};
+use serde::Serialize;
+use serde::de::DeserializeOwned;
+use serde_json::{Map, Value};
+
+use crate::data::{DataError, ScenarioData};
+use crate::interface::{CanonCall, Interface};
+use crate::perturb::{PerturbFamily, PerturbState, Perturbation};
+use crate::rng::Rng;
+
+/// One stage as the task generator built it.
+#[derive(Clone, Debug, PartialEq, Serialize, serde::Deserialize)]
+#[serde(bound(serialize = "R: Serialize", deserialize = "R: DeserializeOwned"))]
+pub struct Stage<R> {
+    /// SimUser's realization of the instruction (canonical names; the
+    /// episode surfaces them through the task's interface).
+    pub instruction: String,
+    /// The structured request: how it updates `z` and what it asks for.
+    pub request: R,
+    /// Minimal number of actions of a correct answer, closing text included.
+    pub steps_min: u32,
+}
+
+/// What the stage oracle says when a stage closes.
+#[derive(Clone, Debug, Default, PartialEq, Eq, Serialize, serde::Deserialize)]
+pub struct GoalCheck {
+    /// The goal `g` is completed and every active rule in `R_u` held.
+    pub satisfied: bool,
+    /// A required tool effect is still missing (closing now is a missing action).
+    pub needs_action: bool,
+    /// The closing text is consistent with the goal and rules.
+    pub text_ok: bool,
+    /// Human-readable reason when not satisfied.
+    pub detail: String,
+}
+
+/// The privileged oracle's next move, in canonical names.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct ExpertMove {
+    pub text: String,
+    pub call: Option<CanonCall>,
+}
+
+impl ExpertMove {
+    pub fn call(text: impl Into<String>, call: CanonCall) -> ExpertMove {
+        ExpertMove { text: text.into(), call: Some(call) }
+    }
+    pub fn say(text: impl Into<String>) -> ExpertMove {
+        ExpertMove { text: text.into(), call: None }
+    }
+}
+
+/// Task-generation options shared by all scenarios.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct GenOptions {
+    /// Stop adding stages once their minimal steps would pass this budget.
+    pub steps_cap: u32,
+    /// A scenario-specific task block (e.g. `forbidden`, `team`, `clean_table`).
+    pub variant: Option<String>,
+}
+
+pub trait Scenario: 'static + Clone + Debug + PartialEq + Send + Sync {
+    const ID: ScenarioId;
+    type Setup: Clone + Debug + PartialEq + Serialize + DeserializeOwned + Send + Sync;
+    type Request: Clone + Debug + PartialEq + Serialize + DeserializeOwned + Send + Sync;
+    /// `w` and `z`'s rules and the bookkeeping `k` is derived from.
+    type World: Clone + Debug + Serialize + Send + Sync;
+    /// The stage goal `g` under the rules in force when it was issued.
+    type Goal: Clone + Debug + Serialize + Send + Sync;
+
+    /// The paper's tools, canonical names and types.
+    fn tools() -> Vec<ToolSpec>;
+    /// Canonical names of the attributes in `k`.
+    fn attribute_names() -> &'static [&'static str];
+    /// `(family, description)` of the paper's rule families.
+    fn rule_families() -> &'static [(&'static str, &'static str)];
+    /// The uncertainty families this scenario draws from.
+    fn perturbation_families() -> &'static [PerturbFamily];
+    /// Every entity name that interface randomization may rename.
+    fn entity_names(setup: &Self::Setup) -> Vec<String>;
+
+    fn init(setup: &Self::Setup) -> Self::World;
+    /// `T_z`: the instruction updates the latent task; returns the goal.
+    fn instruct(world: &mut Self::World, request: &Self::Request) -> Self::Goal;
+    /// Draws this stage's perturbations from `rng` given the stage-start
+    /// state, applies those that change the world at stage start, and keeps
+    /// at least one valid continuation.
+    fn perturb(world: &mut Self::World, goal: &Self::Goal, rng: &mut Rng) -> Vec<Perturbation>;
+    /// `T_w`, `Omega_env` and `T_k` for one canonical tool call. Unknown
+    /// objects and wrong arguments come back as `FeedbackStatus::Error`.
+    fn execute(
+        world: &mut Self::World,
+        goal: &Self::Goal,
+        perts: &mut PerturbState,
+        call: &CanonCall,
+        iface: &Interface,
+    ) -> Feedback;
+    /// `valid(a, z)` for a tool call, judged before it executes.
+    fn valid_call(world: &Self::World, goal: &Self::Goal, perts: &PerturbState, call: &CanonCall) -> bool;
+    /// The stage success oracle at closing time.
+    fn check(world: &Self::World, goal: &Self::Goal, text: &str, iface: &Interface) -> GoalCheck;
+    /// `k`, in surface names.
+    fn attributes(world: &Self::World, iface: &Interface) -> Map<String, Value>;
+    /// The privileged oracle's best next action.
+    fn expert(world: &Self::World, goal: &Self::Goal, perts: &PerturbState) -> ExpertMove;
+    /// `z`, for display as privileged information.
+    fn latent(world: &Self::World, goal: &Self::Goal) -> Value;
+
+    /// Dynamic task building (Appendix "Dynamic Task Building").
+    fn generate(
+        rng: &mut Rng,
+        data: &ScenarioData,
+        opts: &GenOptions,
+    ) -> Result<(Self::Setup, Vec<Stage<Self::Request>>), DataError>;
+    /// Names of the exact-task presets.
+    fn preset_names() -> &'static [&'static str];
+    fn preset(name: &str, data: &ScenarioData) -> Option<Result<(Self::Setup, Vec<Stage<Self::Request>>), DataError>>;
+}

@@ -1,0 +1,2 @@
+//! WarehouseSorting: not yet written.
+crate::stub_scenario!(WarehouseSorting, magma_schemas::ScenarioId::WarehouseSorting);

@@ -1,0 +1,368 @@
+//! The task spec of any scenario and the `World` that runs it: the single
+//! entry point the collectors, the lake and replay use.
+
+use std::sync::Arc;
+
+use magma_schemas::{Action, Observation, ObservationEvent, ScenarioId, StateHash, ToolSpec, FORMAT_VERSION};
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
+
+use crate::data::{Data, DataError};
+use crate::episode::{Episode, StageVerdict, StepOutcome, StepRecord};
+use crate::interface::Interface;
+use crate::perturb::{PerturbFamily, Perturbation};
+use crate::rng::Rng;
+use crate::scenario::{GenOptions, Scenario, Stage};
+use crate::scenarios::{
+    ColorSorting, Delivery, Laundry, MakeCoffee, PressButton, Sorting, WarehouseSorting,
+};
+
+/// Everything that defines one task instance: recorded whole in the lake, so
+/// replay needs nothing else.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(bound = "")]
+pub struct Spec<S: Scenario> {
+    pub format: u32,
+    pub seed: u64,
+    /// `preset:NAME` or `generated` (with the variant, if any).
+    pub source: String,
+    pub steps_cap: u32,
+    /// Whether stage perturbations are drawn (off for the `no-injection` ablation).
+    pub injection: bool,
+    pub interface: Interface,
+    pub setup: S::Setup,
+    pub stages: Vec<Stage<S::Request>>,
+}
+
+macro_rules! scenarios {
+    ($($variant:ident),* $(,)?) => {
+        /// A task spec of any scenario.
+        #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+        #[serde(tag = "scenario", rename_all = "snake_case")]
+        pub enum TaskSpec {
+            $($variant(Spec<$variant>),)*
+        }
+
+        $(impl From<Spec<$variant>> for TaskSpec {
+            fn from(s: Spec<$variant>) -> TaskSpec { TaskSpec::$variant(s) }
+        })*
+
+        #[derive(Clone, Debug)]
+        enum AnyEpisode {
+            $($variant(Box<Episode<$variant>>),)*
+        }
+
+        macro_rules! with_spec {
+            ($spec:expr, $s:ident => $body:expr) => {
+                match $spec {
+                    $(TaskSpec::$variant($s) => $body,)*
+                }
+            };
+        }
+
+        macro_rules! with_episode {
+            ($world:expr, $s:ident, $e:ident, $S:ident => $body:expr) => {
+                match (&*$world.spec, &$world.ep) {
+                    $((TaskSpec::$variant($s), AnyEpisode::$variant($e)) => { type $S = $variant; $body })*
+                    _ => unreachable!("spec and episode of different scenarios"),
+                }
+            };
+        }
+
+        macro_rules! with_episode_mut {
+            ($world:expr, $s:ident, $e:ident, $S:ident => $body:expr) => {
+                match (&*$world.spec, &mut $world.ep) {
+                    $((TaskSpec::$variant($s), AnyEpisode::$variant($e)) => { type $S = $variant; $body })*
+                    _ => unreachable!("spec and episode of different scenarios"),
+                }
+            };
+        }
+
+        fn start_episode(spec: &TaskSpec) -> AnyEpisode {
+            match spec {
+                $(TaskSpec::$variant(s) => AnyEpisode::$variant(Box::new(Episode::start(&s.setup, &s.stages, s.seed, s.injection))),)*
+            }
+        }
+
+        /// Dispatches a generic function over the scenario of `id`.
+        macro_rules! for_scenario {
+            ($id:expr, $S:ident => $body:expr) => {
+                match $id {
+                    $(<$variant as Scenario>::ID => { type $S = $variant; $body })*
+                }
+            };
+        }
+    };
+}
+
+scenarios!(WarehouseSorting, MakeCoffee, ColorSorting, Laundry, Delivery, PressButton, Sorting);
+
+fn build_spec<S: Scenario>(
+    seed: u64,
+    source: String,
+    opts: &GenOptions,
+    injection: bool,
+    randomize: bool,
+    data: &Data,
+    built: (S::Setup, Vec<Stage<S::Request>>),
+) -> Result<Spec<S>, DataError> {
+    let (setup, stages) = built;
+    let tools = S::tools();
+    let names = S::entity_names(&setup);
+    let interface = if randomize {
+        let sd = data.scenario(S::ID)?;
+        Interface::randomize(&tools, S::attribute_names(), &names, &sd.surface, &mut Rng::derived(seed, "interface", 0))
+    } else {
+        Interface::identity(&tools, S::attribute_names(), &names)
+    };
+    Ok(Spec { format: FORMAT_VERSION, seed, source, steps_cap: opts.steps_cap, injection, interface, setup, stages })
+}
+
+impl TaskSpec {
+    /// A generated task: dynamic task building plus interface randomization,
+    /// all from `seed`.
+    pub fn generate(scenario: ScenarioId, seed: u64, opts: &GenOptions, injection: bool, data: &Data) -> Result<TaskSpec, DataError> {
+        let source = match &opts.variant {
+            Some(v) => format!("generated:{v}"),
+            None => "generated".to_string(),
+        };
+        for_scenario!(scenario, S => {
+            let sd = data.scenario(scenario)?;
+            let built = S::generate(&mut Rng::derived(seed, "tasks", 0), sd, opts)?;
+            let spec = build_spec::<S>(seed, source, opts, injection, true, data, built)?;
+            Ok(TaskSpec::from(spec))
+        })
+    }
+
+    /// An exact-task preset, with the paper's own names (no randomization).
+    pub fn preset(scenario: ScenarioId, name: &str, seed: u64, injection: bool, data: &Data) -> Option<Result<TaskSpec, DataError>> {
+        for_scenario!(scenario, S => {
+            let sd = match data.scenario(scenario) { Ok(sd) => sd, Err(e) => return Some(Err(e)) };
+            let built = S::preset(name, sd)?;
+            let opts = GenOptions { steps_cap: 0, variant: None };
+            Some(built.and_then(|b| {
+                let steps: u32 = b.1.iter().map(|s| s.steps_min).sum();
+                let opts = GenOptions { steps_cap: steps, ..opts };
+                build_spec::<S>(seed, format!("preset:{name}"), &opts, injection, false, data, b).map(TaskSpec::from)
+            }))
+        })
+    }
+
+    pub fn preset_names(scenario: ScenarioId) -> &'static [&'static str] {
+        for_scenario!(scenario, S => S::preset_names())
+    }
+
+    pub fn scenario(&self) -> ScenarioId {
+        with_spec!(self, s => scenario_of(s))
+    }
+
+    pub fn seed(&self) -> u64 {
+        with_spec!(self, s => s.seed)
+    }
+
+    pub fn stages_len(&self) -> usize {
+        with_spec!(self, s => s.stages.len())
+    }
+
+    pub fn interface(&self) -> &Interface {
+        with_spec!(self, s => &s.interface)
+    }
+
+    pub fn injection(&self) -> bool {
+        with_spec!(self, s => s.injection)
+    }
+
+    /// The same task with perturbation injection switched on or off.
+    pub fn with_injection(&self, on: bool) -> TaskSpec {
+        let mut t = self.clone();
+        with_spec!(&mut t, s => s.injection = on);
+        t
+    }
+
+    /// The instruction of stage `j` as the policy reads it.
+    pub fn instruction(&self, j: usize) -> String {
+        with_spec!(self, s => s.interface.surface_text(&s.stages[j].instruction))
+    }
+
+    pub fn steps_min(&self, j: usize) -> u32 {
+        with_spec!(self, s => s.stages[j].steps_min)
+    }
+
+    /// The tools as the policy sees them.
+    pub fn surface_tools(&self) -> Vec<ToolSpec> {
+        with_spec!(self, s => s.interface.surface_tools(&tools_of(s)))
+    }
+
+    pub fn to_json(&self) -> Value {
+        serde_json::to_value(self).expect("task spec serializes")
+    }
+}
+
+fn scenario_of<S: Scenario>(_: &Spec<S>) -> ScenarioId {
+    S::ID
+}
+
+fn tools_of<S: Scenario>(_: &Spec<S>) -> Vec<ToolSpec> {
+    S::tools()
+}
+
+/// Static description of a scenario, for `magma scenarios`.
+#[derive(Clone, Debug, Serialize)]
+pub struct ScenarioInfo {
+    pub id: ScenarioId,
+    pub title: &'static str,
+    pub tools: Vec<ToolSpec>,
+    pub rule_families: Vec<(&'static str, &'static str)>,
+    pub perturbations: Vec<PerturbFamily>,
+    pub attributes: Vec<&'static str>,
+    pub presets: Vec<&'static str>,
+    pub physics: bool,
+}
+
+pub fn scenario_info(id: ScenarioId) -> ScenarioInfo {
+    for_scenario!(id, S => ScenarioInfo {
+        id,
+        title: id.title(),
+        tools: S::tools(),
+        rule_families: S::rule_families().to_vec(),
+        perturbations: S::perturbation_families().to_vec(),
+        attributes: S::attribute_names().to_vec(),
+        presets: S::preset_names().to_vec(),
+        physics: matches!(id, ScenarioId::ColorSorting | ScenarioId::Laundry | ScenarioId::Sorting),
+    })
+}
+
+/// A running task: `s = (w, z, k)` plus the stage bookkeeping. Cloning it is
+/// a snapshot (the physics world is part of `w`).
+#[derive(Clone, Debug)]
+pub struct World {
+    spec: Arc<TaskSpec>,
+    ep: AnyEpisode,
+}
+
+impl World {
+    /// `s^0` with the first instruction delivered.
+    pub fn new(spec: Arc<TaskSpec>) -> World {
+        let ep = start_episode(&spec);
+        World { spec, ep }
+    }
+
+    pub fn spec(&self) -> &Arc<TaskSpec> {
+        &self.spec
+    }
+
+    /// The one transition function.
+    pub fn step(&mut self, action: &Action) -> StepOutcome {
+        with_episode_mut!(self, s, e, S => {
+            e.step(action, &s.stages, &S::tools(), &s.interface, s.seed, s.injection)
+        })
+    }
+
+    /// `valid(a, z)`: privileged.
+    pub fn valid(&self, action: &Action) -> bool {
+        with_episode!(self, s, e, S => e.valid(action, &S::tools(), &s.interface))
+    }
+
+    pub fn done(&self) -> bool {
+        with_episode!(self, _s, e, _S => e.done)
+    }
+
+    /// Index of the active stage (the number of stages once done).
+    pub fn stage(&self) -> u32 {
+        with_episode!(self, _s, e, _S => e.stage)
+    }
+
+    pub fn stage_steps(&self) -> u32 {
+        with_episode!(self, _s, e, _S => e.stage_steps)
+    }
+
+    pub fn steps_budget(&self) -> u32 {
+        with_episode!(self, _s, e, _S => e.steps_budget)
+    }
+
+    pub fn perturbations(&self) -> &[Perturbation] {
+        with_episode!(self, _s, e, _S => &e.perts.schedule)
+    }
+
+    pub fn verdicts(&self) -> &[StageVerdict] {
+        with_episode!(self, _s, e, _S => &e.verdicts)
+    }
+
+    /// The steps of the active stage so far.
+    pub fn trace(&self) -> &[StepRecord] {
+        with_episode!(self, _s, e, _S => &e.trace)
+    }
+
+    /// `k` in surface names.
+    pub fn attributes(&self) -> serde_json::Map<String, Value> {
+        with_episode!(self, s, e, S => S::attributes(&e.world, &s.interface))
+    }
+
+    /// The observation opening the current stage (after `new` or a closing step).
+    pub fn instruction_observation(&self) -> Observation {
+        let event = if self.done() {
+            ObservationEvent::End
+        } else {
+            let j = self.stage();
+            ObservationEvent::Instruction { stage: j, text: self.spec.instruction(j as usize) }
+        };
+        Observation { attributes: self.attributes(), event }
+    }
+
+    /// The observation that follows a step's outcome.
+    pub fn observation_after(&self, outcome: &StepOutcome) -> Observation {
+        match (&outcome.closed, &outcome.feedback) {
+            (None, Some(fb)) => Observation {
+                attributes: self.attributes(),
+                event: ObservationEvent::Feedback { feedback: fb.clone() },
+            },
+            _ => self.instruction_observation(),
+        }
+    }
+
+    /// The privileged oracle's next action, in surface names.
+    pub fn expert_action(&self) -> Action {
+        with_episode!(self, s, e, _S => {
+            let m = e.expert();
+            Action::Turn {
+                text: s.interface.surface_text(&m.text),
+                call: m.call.as_ref().map(|c| s.interface.surface_call(c)),
+            }
+        })
+    }
+
+    /// `z = (goal, rules)` and the perturbations: privileged, never shown to
+    /// the policy.
+    pub fn latent(&self) -> Value {
+        with_episode!(self, _s, e, S => serde_json::json!({
+            "stage": e.stage,
+            "latent": S::latent(&e.world, &e.goal),
+            "perturbations": e.perts.schedule,
+            "steps_budget": e.steps_budget,
+        }))
+    }
+
+    /// The canonical encoding the state hash is computed from.
+    pub fn canonical_bytes(&self) -> Vec<u8> {
+        with_episode!(self, s, e, _S => {
+            let mut out = s.seed.to_le_bytes().to_vec();
+            out.extend(serde_json::to_vec(&**e).expect("episode serializes"));
+            out
+        })
+    }
+
+    /// The stable 128-bit state hash: blake3 of the canonical encoding.
+    pub fn hash(&self) -> StateHash {
+        crate::hash::hash_bytes(&self.canonical_bytes())
+    }
+}
+
+/// `replay(task spec, actions)`: the state reached by folding `actions`
+/// through the transition function.
+pub fn replay(spec: Arc<TaskSpec>, actions: &[Action]) -> World {
+    let mut w = World::new(spec);
+    for a in actions {
+        w.step(a);
+    }
+    w
+}

@@ -1,0 +1,199 @@
+//! Actions `a = (a_u, a_m)`, tool feedback, observations `o = (k, q)` and the
+//! failure taxonomy of the paper's Appendix "Failure Taxonomy".
+
+use serde::{Deserialize, Serialize};
+use serde_json::{Map, Value};
+
+/// A tool invocation `a_m = (u_i, x_i)` as the policy wrote it (surface names).
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ToolCall {
+    pub name: String,
+    pub arguments: Map<String, Value>,
+}
+
+impl ToolCall {
+    pub fn new(name: impl Into<String>, arguments: Value) -> ToolCall {
+        let arguments = match arguments {
+            Value::Object(m) => m,
+            Value::Null => Map::new(),
+            other => panic!("tool-call arguments must be an object, got {other}"),
+        };
+        ToolCall { name: name.into(), arguments }
+    }
+
+    /// `name(k=v, ...)` with arguments in a canonical JSON form (sorted keys).
+    pub fn render(&self) -> String {
+        let args: Vec<String> = canonical_object(&self.arguments)
+            .iter()
+            .map(|(k, v)| format!("{k}={v}"))
+            .collect();
+        format!("{}({})", self.name, args.join(", "))
+    }
+}
+
+fn canonical_object(m: &Map<String, Value>) -> Vec<(String, String)> {
+    let mut v: Vec<(String, String)> = m
+        .iter()
+        .map(|(k, v)| (k.clone(), canonical_json(v)))
+        .collect();
+    v.sort();
+    v
+}
+
+/// JSON with object keys sorted at every level: one text per value.
+pub fn canonical_json(v: &Value) -> String {
+    match v {
+        Value::Object(m) => {
+            let inner: Vec<String> = canonical_object(m)
+                .into_iter()
+                .map(|(k, v)| format!("{}:{v}", Value::String(k)))
+                .collect();
+            format!("{{{}}}", inner.join(","))
+        }
+        Value::Array(a) => {
+            let inner: Vec<String> = a.iter().map(canonical_json).collect();
+            format!("[{}]", inner.join(","))
+        }
+        other => other.to_string(),
+    }
+}
+
+/// One policy turn. Text-only turns (answers, refusals, clarifications) are
+/// actions too; output that does not parse is kept whole as `Malformed`.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum Action {
+    Turn { text: String, call: Option<ToolCall> },
+    Malformed { raw: String },
+}
+
+impl Action {
+    pub fn text(text: impl Into<String>) -> Action {
+        Action::Turn { text: text.into(), call: None }
+    }
+
+    pub fn call(text: impl Into<String>, name: &str, arguments: Value) -> Action {
+        Action::Turn { text: text.into(), call: Some(ToolCall::new(name, arguments)) }
+    }
+
+    pub fn tool_call(&self) -> Option<&ToolCall> {
+        match self {
+            Action::Turn { call, .. } => call.as_ref(),
+            Action::Malformed { .. } => None,
+        }
+    }
+
+    pub fn render(&self) -> String {
+        match self {
+            Action::Turn { text, call: Some(c) } if text.is_empty() => c.render(),
+            Action::Turn { text, call: Some(c) } => format!("{text:?} + {}", c.render()),
+            Action::Turn { text, call: None } => format!("{text:?}"),
+            Action::Malformed { raw } => format!("<malformed {raw:?}>"),
+        }
+    }
+}
+
+/// How a tool execution went, as reported to the policy.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FeedbackStatus {
+    /// The skill ran and did what was asked.
+    Ok,
+    /// The skill ran but its physical execution failed (grasp, reach, slip, ...).
+    Failed,
+    /// The call was rejected before execution (unknown tool, bad arguments,
+    /// unknown object, unparseable output).
+    Error,
+    /// The skill ran but reported nothing (a "missing feedback" perturbation).
+    Silent,
+}
+
+/// Tool feedback `q in E`: the outcome class, a machine-readable code and the
+/// text the policy reads.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Feedback {
+    pub status: FeedbackStatus,
+    /// e.g. `ok`, `grasp_failed`, `unreachable`, `unknown_object`, `slipped`.
+    pub code: String,
+    pub text: String,
+}
+
+impl Feedback {
+    pub fn ok(text: impl Into<String>) -> Feedback {
+        Feedback { status: FeedbackStatus::Ok, code: "ok".into(), text: text.into() }
+    }
+    pub fn failed(code: &str, text: impl Into<String>) -> Feedback {
+        Feedback { status: FeedbackStatus::Failed, code: code.into(), text: text.into() }
+    }
+    pub fn error(code: &str, text: impl Into<String>) -> Feedback {
+        Feedback { status: FeedbackStatus::Error, code: code.into(), text: text.into() }
+    }
+}
+
+/// The coarse failure labels of the paper's taxonomy.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FailureClass {
+    /// The stage goal is not completed, or an active rule is violated.
+    GoalFailure,
+    /// Goal and rules hold but the target action budget is exceeded.
+    SuboptimalCompletion,
+    /// No tool call although the stage required one.
+    MissingAction,
+    /// Non-existent tool, invalid argument names, schema violation, or an
+    /// object not in the current structured state `k`.
+    InvalidToolCall,
+    /// Output that cannot be parsed into the action format.
+    FormatFailure,
+    /// The user-facing text contradicts, ignores or prematurely confirms the
+    /// active goal or rules.
+    TextualConsistency,
+}
+
+impl FailureClass {
+    pub const ALL: [FailureClass; 6] = [
+        FailureClass::GoalFailure,
+        FailureClass::SuboptimalCompletion,
+        FailureClass::MissingAction,
+        FailureClass::InvalidToolCall,
+        FailureClass::FormatFailure,
+        FailureClass::TextualConsistency,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            FailureClass::GoalFailure => "goal_failure",
+            FailureClass::SuboptimalCompletion => "suboptimal_completion",
+            FailureClass::MissingAction => "missing_action",
+            FailureClass::InvalidToolCall => "invalid_tool_call",
+            FailureClass::FormatFailure => "format_failure",
+            FailureClass::TextualConsistency => "textual_consistency",
+        }
+    }
+
+    /// Interface-level failures point at the faulty step directly.
+    pub fn is_interface_level(self) -> bool {
+        !matches!(self, FailureClass::GoalFailure | FailureClass::SuboptimalCompletion)
+    }
+}
+
+/// What the policy receives: `o = (k, q)`, with `q` either a user instruction
+/// or the feedback of the preceding tool call. Names are surface forms.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Observation {
+    /// The structured, fully observed task attributes `k`.
+    pub attributes: Map<String, Value>,
+    #[serde(flatten)]
+    pub event: ObservationEvent,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "event", rename_all = "snake_case")]
+pub enum ObservationEvent {
+    /// `q in I`: a new user instruction opening stage `stage`.
+    Instruction { stage: u32, text: String },
+    /// `q in E`: tool feedback.
+    Feedback { feedback: Feedback },
+    /// The task has no further instruction.
+    End,
+}

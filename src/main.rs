@@ -1,1 +1,217 @@
-fn main(){}
+//! The `magma` command line: a thin layer over the workspace crates. Parses
+//! flags, reads files, prints; all logic lives in the libraries.
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::sync::Arc;
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use clap::{Parser, Subcommand};
+use magma_replay::{Data, GenOptions, TaskSpec, World, scenario_info};
+use magma_schemas::ScenarioId;
+
+#[derive(Parser)]
+#[command(name = "magma", version, about = "magma-lake: MAGMA-GEN rollout trees as an event-sourced data lake")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// List the seven scenarios with their tools and rule families.
+    Scenarios {
+        /// Print tools as JSON schemas (OpenAI `tools` entries) and everything as JSON.
+        #[arg(long)]
+        json: bool,
+        /// Read scenario data from DIR (the layout of `data/`) instead of the embedded copy.
+        #[arg(long, value_name = "DIR")]
+        data: Option<PathBuf>,
+    },
+    /// Build one task (generated or preset) and print its full spec as JSON.
+    Task {
+        #[arg(long)]
+        scenario: String,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// A task block of the protocol (e.g. `forbidden`, `team`, `clean_table`).
+        #[arg(long)]
+        variant: Option<String>,
+        /// An exact-task preset instead of a generated task.
+        #[arg(long)]
+        preset: Option<String>,
+        /// Target-step budget of a generated task.
+        #[arg(long, default_value_t = 20)]
+        steps_cap: u32,
+        /// Draw no stage perturbations.
+        #[arg(long)]
+        no_injection: bool,
+        #[arg(long, value_name = "DIR")]
+        data: Option<PathBuf>,
+    },
+    /// Run the world on an embedded default: generated tasks of all seven
+    /// scenarios played by the privileged expert, each replayed and checked.
+    Demo {
+        /// Tasks per scenario.
+        #[arg(long, default_value_t = 4)]
+        tasks: u64,
+    },
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    match run(cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {}", one_line(&e));
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn one_line(e: &anyhow::Error) -> String {
+    let parts: Vec<String> = e.chain().map(|c| c.to_string()).collect();
+    parts.join(": ").replace('\n', " ")
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Scenarios { json, data } => scenarios(json, data.as_deref()),
+        Command::Task { scenario, seed, variant, preset, steps_cap, no_injection, data } => {
+            let data = load_data(data.as_deref())?;
+            let id = parse_scenario(&scenario)?;
+            let spec = match preset {
+                Some(name) => TaskSpec::preset(id, &name, seed, !no_injection, &data).ok_or_else(|| {
+                    anyhow::anyhow!(
+                        "scenario {id} has no preset {name:?} (presets: {})",
+                        TaskSpec::preset_names(id).join(", ")
+                    )
+                })??,
+                None => TaskSpec::generate(id, seed, &GenOptions { steps_cap, variant }, !no_injection, &data)?,
+            };
+            println!("{}", serde_json::to_string_pretty(&spec.to_json())?);
+            Ok(())
+        }
+        Command::Demo { tasks } => demo(tasks),
+    }
+}
+
+fn parse_scenario(name: &str) -> Result<ScenarioId> {
+    ScenarioId::from_name(name).ok_or_else(|| {
+        let all: Vec<&str> = ScenarioId::ALL.iter().map(|s| s.name()).collect();
+        anyhow::anyhow!("unknown scenario {name:?} (one of: {})", all.join(", "))
+    })
+}
+
+/// The embedded data, or edited copies from `dir` (same layout as `data/`).
+fn load_data(dir: Option<&Path>) -> Result<Data> {
+    let Some(dir) = dir else { return Ok(Data::embedded().clone()) };
+    if !dir.is_dir() {
+        bail!("data directory {} does not exist", dir.display());
+    }
+    let mut files = Vec::new();
+    for (id, embedded_name) in Data::embedded_files() {
+        let rel = embedded_name.strip_prefix("data/").unwrap_or(embedded_name);
+        let path = dir.join(rel);
+        let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+        files.push((id, path.display().to_string(), text));
+    }
+    Ok(Data::parse(&files)?)
+}
+
+fn scenarios(json: bool, data: Option<&Path>) -> Result<()> {
+    // Loading validates edited data files even when only listing.
+    load_data(data)?;
+    let infos: Vec<_> = ScenarioId::ALL.into_iter().map(scenario_info).collect();
+    if json {
+        let out: Vec<serde_json::Value> = infos
+            .iter()
+            .map(|i| {
+                serde_json::json!({
+                    "id": i.id,
+                    "title": i.title,
+                    "tools": i.tools.iter().map(|t| t.json_schema()).collect::<Vec<_>>(),
+                    "rule_families": i.rule_families.iter().map(|(n, d)| serde_json::json!({"name": n, "description": d})).collect::<Vec<_>>(),
+                    "perturbations": i.perturbations,
+                    "attributes": i.attributes,
+                    "presets": i.presets,
+                    "physics": i.physics,
+                })
+            })
+            .collect();
+        println!("{}", serde_json::to_string_pretty(&out)?);
+        return Ok(());
+    }
+    for i in infos {
+        println!("{} ({}){}", i.title, i.id, if i.physics { "  [rapier3d physics]" } else { "" });
+        println!("  tools:");
+        for t in &i.tools {
+            println!("    {}", t.signature());
+        }
+        println!("  rule families:");
+        for (n, d) in &i.rule_families {
+            println!("    {n}: {d}");
+        }
+        let perts: Vec<&str> = i.perturbations.iter().map(|p| p.name()).collect();
+        println!("  uncertainty: {}", if perts.is_empty() { "none".to_string() } else { perts.join(", ") });
+        if !i.presets.is_empty() {
+            println!("  presets: {}", i.presets.join(", "));
+        }
+        println!();
+    }
+    Ok(())
+}
+
+fn demo(tasks: u64) -> Result<()> {
+    let t0 = Instant::now();
+    let data = Data::embedded();
+    println!("{:<18} {:>5} {:>7} {:>9} {:>11} {:>13} {:>8}", "scenario", "tasks", "stages", "succeeded", "transitions", "perturbations", "replay");
+    let mut total_steps = 0u64;
+    for id in ScenarioId::ALL {
+        let (mut stages, mut ok, mut steps, mut perts) = (0usize, 0usize, 0u64, 0usize);
+        let mut replay_ok = true;
+        for seed in 0..tasks {
+            let spec = Arc::new(TaskSpec::generate(id, seed, &GenOptions { steps_cap: 20, variant: None }, true, data)?);
+            let mut w = World::new(spec.clone());
+            let mut actions = Vec::new();
+            let mut hashes = Vec::new();
+            while !w.done() {
+                perts += if w.stage_steps() == 0 { w.perturbations().len() } else { 0 };
+                let a = w.expert_action();
+                w.step(&a);
+                actions.push(a);
+                hashes.push(w.hash());
+                if actions.len() > 5_000 {
+                    bail!("{id} seed {seed}: the expert did not finish");
+                }
+            }
+            stages += w.verdicts().len();
+            ok += w.verdicts().iter().filter(|v| v.success).count();
+            steps += actions.len() as u64;
+            // Replay from the spec and the actions alone must give the same hashes.
+            let mut r = World::new(spec);
+            for (a, h) in actions.iter().zip(&hashes) {
+                r.step(a);
+                replay_ok &= r.hash() == *h;
+            }
+        }
+        total_steps += steps;
+        println!(
+            "{:<18} {:>5} {:>7} {:>9} {:>11} {:>13} {:>8}",
+            id.name(),
+            tasks,
+            stages,
+            ok,
+            steps,
+            perts,
+            if replay_ok { "ok" } else { "MISMATCH" }
+        );
+        if !replay_ok {
+            bail!("replay of {id} diverged from the live run");
+        }
+    }
+    println!("\n{total_steps} transitions in {:.2} s", t0.elapsed().as_secs_f64());
+    println!("next: `magma scenarios`, `magma task --scenario color_sorting --seed 7`");
+    Ok(())
+}

@@ -179,6 +179,13 @@ impl TaskSpec {
         t
     }
 
+    /// The same task with the paper's own names (no interface randomization).
+    pub fn with_identity_interface(&self) -> TaskSpec {
+        let mut t = self.clone();
+        with_spec!(&mut t, s => s.interface = identity_of(s));
+        t
+    }
+
     /// The instruction of stage `j` as the policy reads it.
     pub fn instruction(&self, j: usize) -> String {
         with_spec!(self, s => s.interface.surface_text(&s.stages[j].instruction))
@@ -200,6 +207,10 @@ impl TaskSpec {
 
 fn scenario_of<S: Scenario>(_: &Spec<S>) -> ScenarioId {
     S::ID
+}
+
+fn identity_of<S: Scenario>(s: &Spec<S>) -> Interface {
+    Interface::identity(&S::tools(), S::attribute_names(), &S::entity_names(&s.setup))
 }
 
 fn tools_of<S: Scenario>(_: &Spec<S>) -> Vec<ToolSpec> {

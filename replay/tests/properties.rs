@@ -1,0 +1,154 @@
+//! Determinism properties over many seeds of every scenario: live and replay
+//! agree hash for hash, a snapshot restored and continued equals the straight
+//! run, two runs are byte-equal, and interface randomization never changes
+//! the latent task. Action scripts mix the expert with seeded mistakes so the
+//! error paths are exercised too. A failure prints its scenario and seed.
+
+use std::sync::Arc;
+
+use magma_replay::testing::generated;
+use magma_replay::{Rng, TaskSpec, World, replay};
+use magma_schemas::{Action, ParamType, ScenarioId, ToolCall};
+use serde_json::{Map, Value, json};
+
+const STEPS_MAX: usize = 400;
+
+fn seeds(id: ScenarioId) -> std::ops::Range<u64> {
+    match id {
+        ScenarioId::ColorSorting | ScenarioId::Laundry | ScenarioId::Sorting => 0..12,
+        _ => 0..40,
+    }
+}
+
+/// A seeded mistake of the kinds a weak policy makes.
+fn mistake(spec: &TaskSpec, rng: &mut Rng) -> Action {
+    let names: Vec<String> = spec.interface().names.values().cloned().collect();
+    let tools = spec.surface_tools();
+    match rng.below(4) {
+        0 => Action::Malformed { raw: "<tool_call>{\"name\": ".into() },
+        1 => Action::text("Done."),
+        _ => {
+            let t = rng.pick(&tools).clone();
+            let mut args = Map::new();
+            for p in &t.params {
+                let v = match p.ty {
+                    ParamType::Str if !names.is_empty() => json!(rng.pick(&names)),
+                    ParamType::Str => json!("thing"),
+                    ParamType::Int => json!(rng.range(1, 4)),
+                    ParamType::ListStr => json!([rng.pick(&names).clone()]),
+                    ParamType::DictStr => json!({rng.pick(&names).clone(): rng.pick(&names).clone()}),
+                };
+                args.insert(p.name.clone(), v);
+            }
+            if rng.chance(0.1) {
+                args.insert("bogus".into(), Value::Bool(true));
+            }
+            Action::Turn { text: String::new(), call: Some(ToolCall { name: t.name, arguments: args }) }
+        }
+    }
+}
+
+/// Plays a noisy expert; returns the actions and the hash after each.
+fn noisy_run(spec: Arc<TaskSpec>, seed: u64) -> (World, Vec<Action>, Vec<magma_schemas::StateHash>) {
+    let mut rng = Rng::derived(seed, "noisy", 0);
+    let mut w = World::new(spec.clone());
+    let (mut actions, mut hashes) = (Vec::new(), Vec::new());
+    while !w.done() && actions.len() < STEPS_MAX {
+        let a = if rng.chance(0.2) { mistake(&spec, &mut rng) } else { w.expert_action() };
+        w.step(&a);
+        actions.push(a);
+        hashes.push(w.hash());
+    }
+    (w, actions, hashes)
+}
+
+#[test]
+fn live_and_replay_hashes_agree() {
+    for id in ScenarioId::ALL {
+        for seed in seeds(id) {
+            let spec = generated(id, seed, None, 20);
+            let (_, actions, hashes) = noisy_run(spec.clone(), seed);
+            let mut rng = Rng::new(seed);
+            for _ in 0..4 {
+                let i = rng.below(actions.len());
+                let r = replay(spec.clone(), &actions[..=i]);
+                assert_eq!(r.hash(), hashes[i], "{id} seed {seed}: replay of {} actions differs", i + 1);
+            }
+            // And the full fold, step by step.
+            let mut r = World::new(spec.clone());
+            for (i, a) in actions.iter().enumerate() {
+                r.step(a);
+                assert_eq!(r.hash(), hashes[i], "{id} seed {seed} step {i}");
+            }
+        }
+    }
+}
+
+#[test]
+fn snapshot_restore_equals_straight_run() {
+    for id in ScenarioId::ALL {
+        for seed in seeds(id) {
+            let spec = generated(id, seed, None, 20);
+            let (straight, actions, _) = noisy_run(spec.clone(), seed);
+            let k = Rng::new(seed ^ 0x5eed).below(actions.len());
+            let mut w = World::new(spec.clone());
+            for a in &actions[..k] {
+                w.step(a);
+            }
+            let mut restored = w.clone();
+            drop(w);
+            for a in &actions[k..] {
+                restored.step(a);
+            }
+            assert_eq!(restored.hash(), straight.hash(), "{id} seed {seed} snapshot at {k}");
+            assert_eq!(restored.canonical_bytes(), straight.canonical_bytes(), "{id} seed {seed}");
+        }
+    }
+}
+
+#[test]
+fn two_runs_are_byte_equal() {
+    for id in ScenarioId::ALL {
+        for seed in seeds(id).take(6) {
+            let a = generated(id, seed, None, 20);
+            let b = generated(id, seed, None, 20);
+            assert_eq!(serde_json::to_vec(&a.to_json()).unwrap(), serde_json::to_vec(&b.to_json()).unwrap(), "{id} seed {seed}: spec");
+            let (wa, _, ha) = noisy_run(a, seed);
+            let (wb, _, hb) = noisy_run(b, seed);
+            assert_eq!(ha, hb, "{id} seed {seed}");
+            assert_eq!(wa.canonical_bytes(), wb.canonical_bytes(), "{id} seed {seed}");
+        }
+    }
+}
+
+#[test]
+fn spec_round_trips_through_json() {
+    for id in ScenarioId::ALL {
+        let spec = generated(id, 3, None, 20);
+        let back: TaskSpec = serde_json::from_value(spec.to_json()).unwrap();
+        assert_eq!(*spec, back, "{id}");
+    }
+}
+
+#[test]
+fn interface_randomization_keeps_the_latent_task() {
+    for id in ScenarioId::ALL {
+        for seed in seeds(id).take(8) {
+            let spec = generated(id, seed, None, 20);
+            let plain = Arc::new(spec.with_identity_interface());
+            let (wa, _, _) = magma_replay::testing::run_expert(spec.clone());
+            let (wb, _, _) = magma_replay::testing::run_expert(plain.clone());
+            assert_eq!(wa.verdicts(), wb.verdicts(), "{id} seed {seed}");
+            assert_eq!(wa.latent(), wb.latent(), "{id} seed {seed}");
+        }
+    }
+}
+
+#[test]
+fn different_seeds_give_different_interfaces() {
+    for id in ScenarioId::ALL {
+        let distinct: std::collections::BTreeSet<String> =
+            (0..10).map(|s| serde_json::to_string(generated(id, s, None, 20).interface()).unwrap()).collect();
+        assert!(distinct.len() > 1, "{id}: interface randomization drew one interface for ten seeds");
+    }
+}

@@ -1,11 +1,12 @@
 //! Actions `a = (a_u, a_m)`, tool feedback, observations `o = (k, q)` and the
 //! failure taxonomy of the paper's Appendix "Failure Taxonomy".
 
+use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value};
 
 /// A tool invocation `a_m = (u_i, x_i)` as the policy wrote it (surface names).
-#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
 pub struct ToolCall {
     pub name: String,
     pub arguments: Map<String, Value>,
@@ -60,7 +61,7 @@ pub fn canonical_json(v: &Value) -> String {
 
 /// One policy turn. Text-only turns (answers, refusals, clarifications) are
 /// actions too; output that does not parse is kept whole as `Malformed`.
-#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum Action {
     Turn { text: String, call: Option<ToolCall> },
@@ -94,7 +95,7 @@ impl Action {
 }
 
 /// How a tool execution went, as reported to the policy.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize, JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum FeedbackStatus {
     /// The skill ran and did what was asked.
@@ -110,7 +111,7 @@ pub enum FeedbackStatus {
 
 /// Tool feedback `q in E`: the outcome class, a machine-readable code and the
 /// text the policy reads.
-#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
 pub struct Feedback {
     pub status: FeedbackStatus,
     /// e.g. `ok`, `grasp_failed`, `unreachable`, `unknown_object`, `slipped`.
@@ -131,7 +132,7 @@ impl Feedback {
 }
 
 /// The coarse failure labels of the paper's taxonomy.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize, JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum FailureClass {
     /// The stage goal is not completed, or an active rule is violated.

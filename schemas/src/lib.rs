@@ -2,6 +2,8 @@
 //! feedback, failure classes and observations. Pure data, no I/O.
 
 pub mod action;
+pub mod events;
+pub mod tables;
 pub mod tool;
 
 pub use action::{

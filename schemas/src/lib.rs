@@ -2,6 +2,7 @@
 //! feedback, failure classes and observations. Pure data, no I/O.
 
 pub mod action;
+pub mod chat;
 pub mod events;
 pub mod tables;
 pub mod tool;

@@ -1,0 +1,242 @@
+//! The collection machinery every collector shares: a `TaskRun` emits the
+//! task header, nodes, transitions, model calls, stage starts and rollouts
+//! through a `Recorder`, stepping `World`s (cloned to branch). The base
+//! `rollout` collector lives here too: one on-policy rollout per task,
+//! stopping at the first failed stage (a collector that cannot complete a
+//! subgoal does not receive the later ones).
+
+use std::sync::Arc;
+
+use magma_replay::episode::{StageVerdict, StepOutcome};
+use magma_replay::rng::derive_seed;
+use magma_replay::{TaskSpec, World};
+use magma_schemas::chat::{ChatMessage, action_message, observation_message, system_message};
+use magma_schemas::events::{
+    Event, ModelCall, Node, Origin, Role, Rollout, RolloutEdge, StageStarted, TaskStarted, Transition,
+};
+use magma_schemas::{Action, ToolSpec};
+use serde_json::json;
+
+use crate::error::Result;
+use crate::plan::PlannedTask;
+use crate::policy::{Policy, PolicyRequest, Sample};
+use crate::record::Recorder;
+
+/// A state in the tree being built, with what the policy saw to reach it.
+#[derive(Clone)]
+pub struct NodeRef {
+    pub id: u64,
+    pub world: World,
+    pub depth: u32,
+    /// The chat the policy sees in this state.
+    pub messages: Vec<ChatMessage>,
+}
+
+/// Per-task statistics the driver reports.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct TaskStats {
+    pub transitions: u64,
+    pub stages_reached: u32,
+    pub stages_succeeded: u32,
+}
+
+pub struct TaskRun<'r, 's> {
+    pub rec: &'r mut Recorder<'s>,
+    pub spec: Arc<TaskSpec>,
+    pub tools: Vec<ToolSpec>,
+    pub run_seed: u64,
+    pub policy: &'r dyn Policy,
+    pub stats: TaskStats,
+}
+
+impl<'r, 's> TaskRun<'r, 's> {
+    pub fn new(rec: &'r mut Recorder<'s>, spec: Arc<TaskSpec>, run_seed: u64, policy: &'r dyn Policy) -> Self {
+        let tools = spec.surface_tools();
+        TaskRun { rec, spec, tools, run_seed, policy, stats: TaskStats::default() }
+    }
+
+    /// Emits the task header, the root node and its stage start.
+    pub fn start(&mut self, planned: &PlannedTask) -> Result<NodeRef> {
+        let run = self.rec.run.clone();
+        self.rec.emit(Event::TaskStarted(TaskStarted {
+            run: run.clone(),
+            task: self.rec.task,
+            scenario: self.spec.scenario().name().into(),
+            block: planned.block.clone(),
+            seed: self.spec.seed(),
+            stages: self.spec.stages_len() as u32,
+            spec: self.spec.to_json(),
+        }))?;
+        let world = World::new(self.spec.clone());
+        let id = self.rec.next_node();
+        self.rec.emit(Event::Node(Node {
+            run,
+            task: self.rec.task,
+            node: id,
+            parent: None,
+            stage: world.stage(),
+            depth: 0,
+            state_hash: world.hash().hex(),
+            origin: Origin::Root,
+        }))?;
+        let mut messages = vec![system_message(&self.tools)];
+        messages.extend(observation_message(&world.instruction_observation(), None));
+        let root = NodeRef { id, world, depth: 0, messages };
+        self.stage_started(&root)?;
+        Ok(root)
+    }
+
+    /// Emits the start of the stage active in `node` (its first state).
+    pub fn stage_started(&mut self, node: &NodeRef) -> Result<()> {
+        let j = node.world.stage();
+        self.stats.stages_reached += 1;
+        self.rec.emit(Event::StageStarted(StageStarted {
+            run: self.rec.run.clone(),
+            task: self.rec.task,
+            stage: j,
+            node: node.id,
+            stage_seed: derive_seed(self.spec.seed(), "stage", j as u64),
+            steps_min: self.spec.steps_min(j as usize),
+            steps_budget: node.world.steps_budget(),
+            instruction: self.spec.instruction(j as usize),
+            perturbations: serde_json::to_value(node.world.perturbations()).expect("perturbations"),
+        }))
+    }
+
+    /// `n` policy samples in `node`, each logged as a model call.
+    pub fn sample(&mut self, node: &NodeRef, n: usize) -> Result<Vec<(Sample, u64)>> {
+        let seed = derive_seed(self.run_seed, "policy", node.id);
+        let req = PolicyRequest { world: &node.world, messages: &node.messages, tools: &self.tools };
+        let samples = self.policy.sample(&req, n, seed);
+        let request = json!({
+            "model": self.policy.model(),
+            "messages": node.messages,
+            "tools": self.tools.iter().map(ToolSpec::json_schema).collect::<Vec<_>>(),
+            "n": n,
+        });
+        let mut out = Vec::new();
+        for s in samples {
+            let call = self.rec.next_call();
+            self.rec.emit(Event::ModelCall(ModelCall {
+                run: self.rec.run.clone(),
+                task: self.rec.task,
+                call,
+                node: node.id,
+                role: Role::Policy,
+                model: self.policy.model(),
+                request: request.clone(),
+                response: s.raw.clone(),
+                parsed: if s.parse_error.is_none() { Some(serde_json::to_value(&s.action).expect("action")) } else { None },
+                parse_error: s.parse_error.clone(),
+                latency_ms: s.latency_ms,
+                prompt_tokens: s.prompt_tokens,
+                completion_tokens: s.completion_tokens,
+            }))?;
+            out.push((s, call));
+        }
+        Ok(out)
+    }
+
+    /// Executes `action` from `node` on a copy of its state; emits the child
+    /// node and the transition.
+    pub fn step(&mut self, node: &NodeRef, raw: &str, action: &Action, origin: Origin, model_call: Option<u64>) -> Result<(NodeRef, StepOutcome)> {
+        let mut world = node.world.clone();
+        let stage = world.stage();
+        let step = world.stage_steps();
+        let outcome = world.step(action);
+        let id = self.rec.next_node();
+        let hash = world.hash().hex();
+        self.rec.emit(Event::Node(Node {
+            run: self.rec.run.clone(),
+            task: self.rec.task,
+            node: id,
+            parent: Some(node.id),
+            stage: world.stage(),
+            depth: node.depth + 1,
+            state_hash: hash.clone(),
+            origin,
+        }))?;
+        self.rec.emit(Event::Transition(Transition {
+            run: self.rec.run.clone(),
+            task: self.rec.task,
+            node: node.id,
+            child: id,
+            stage,
+            step,
+            raw: raw.to_string(),
+            action: action.clone(),
+            tool_call: action.tool_call().cloned(),
+            feedback: outcome.feedback.clone(),
+            child_hash: hash,
+            valid: outcome.valid,
+            failure_class: outcome.error,
+            stage_closed: outcome.closed.is_some(),
+            stage_success: outcome.closed.as_ref().map(|v| v.success),
+            stage_failure: outcome.closed.as_ref().and_then(|v| v.failure),
+            model_call,
+        }))?;
+        self.stats.transitions += 1;
+        let call_id = format!("call_{}", node.depth);
+        let mut messages = node.messages.clone();
+        messages.push(action_message(action, raw, &call_id));
+        let obs = world.observation_after(&outcome);
+        let tool_turn = action.tool_call().is_some() && outcome.closed.is_none();
+        messages.extend(observation_message(&obs, tool_turn.then_some(call_id.as_str())));
+        Ok((NodeRef { id, world, depth: node.depth + 1, messages }, outcome))
+    }
+
+    /// Emits a rollout from `root` along `edges` to `leaf`.
+    pub fn rollout(&mut self, root: u64, edges: &[(u64, u64)], leaf: u64, verdict: &StageVerdict) -> Result<u64> {
+        let id = self.rec.next_rollout();
+        if verdict.success {
+            self.stats.stages_succeeded += 1;
+        }
+        self.rec.emit(Event::Rollout(Rollout {
+            run: self.rec.run.clone(),
+            task: self.rec.task,
+            rollout: id,
+            root,
+            leaf,
+            stage: verdict.stage,
+            success: verdict.success,
+            failure_class: verdict.failure,
+            steps: verdict.steps,
+        }))?;
+        for &(node, child) in edges {
+            self.rec.emit(Event::RolloutEdge(RolloutEdge {
+                run: self.rec.run.clone(),
+                task: self.rec.task,
+                rollout: id,
+                node,
+                child,
+                stage: verdict.stage,
+            }))?;
+        }
+        Ok(id)
+    }
+}
+
+/// The base collector: one on-policy rollout per task.
+pub fn collect_rollout(tr: &mut TaskRun<'_, '_>, planned: &PlannedTask) -> Result<()> {
+    let mut cur = tr.start(planned)?;
+    let mut stage_root = cur.id;
+    let mut edges = Vec::new();
+    while !cur.world.done() {
+        let (sample, call) = tr.sample(&cur, 1)?.remove(0);
+        let (child, outcome) = tr.step(&cur, &sample.raw, &sample.action, Origin::PolicySample, Some(call))?;
+        edges.push((cur.id, child.id));
+        if let Some(v) = outcome.closed {
+            tr.rollout(stage_root, &edges, child.id, &v)?;
+            edges.clear();
+            if !v.success {
+                break;
+            }
+            if !child.world.done() {
+                tr.stage_started(&child)?;
+            }
+            stage_root = child.id;
+        }
+        cur = child;
+    }
+    Ok(())
+}

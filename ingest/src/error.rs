@@ -1,0 +1,37 @@
+//! The ingest crate's one error type. Each variant says whose problem it is:
+//! the user's request, the data on disk, or an I/O failure.
+
+use std::path::PathBuf;
+
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// The request cannot be served as asked (unknown run, run exists, ...).
+    #[error("{0}")]
+    Usage(String),
+    /// A file on disk is not what the lake says it should be.
+    #[error("{path}: {message}")]
+    Corrupt { path: PathBuf, message: String },
+    #[error("{path}: {source}")]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error(transparent)]
+    Data(#[from] magma_replay::DataError),
+}
+
+pub type Result<T> = std::result::Result<T, Error>;
+
+impl Error {
+    pub fn corrupt(path: impl Into<PathBuf>, message: impl std::fmt::Display) -> Error {
+        Error::Corrupt { path: path.into(), message: message.to_string() }
+    }
+}
+
+/// Attaches a path to an I/O error.
+pub trait IoContext<T> {
+    fn at(self, path: &std::path::Path) -> Result<T>;
+}
+
+impl<T> IoContext<T> for std::io::Result<T> {
+    fn at(self, path: &std::path::Path) -> Result<T> {
+        self.map_err(|source| Error::Io { path: path.to_path_buf(), source })
+    }
+}

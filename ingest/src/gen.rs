@@ -1,0 +1,169 @@
+//! `magma gen`: runs a collector over a plan into the lake. Tasks are grouped
+//! into fixed batches (`BATCH_TASKS` consecutive tasks); each batch runs on
+//! one rayon worker, writes its own files and commits on its own. The content
+//! of a batch depends only on its tasks, so the lake is byte-identical
+//! whatever `--jobs` is, and a resumed run equals an uninterrupted one.
+
+use std::collections::BTreeMap;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU32, Ordering};
+
+use magma_replay::Data;
+use magma_schemas::events::{Event, RunStarted, EVENTS_VERSION};
+use magma_schemas::FORMAT_VERSION;
+use rayon::prelude::*;
+use serde_json::{Value, json};
+
+use crate::batch::{BatchWriter, EventSink};
+use crate::collect::{TaskRun, collect_rollout};
+use crate::error::{Error, Result};
+use crate::lake::Lake;
+use crate::plan::{Plan, PlannedTask};
+use crate::policy::parse_policy;
+use crate::record::Recorder;
+
+/// Tasks per batch: the most a killed run can lose per worker.
+pub const BATCH_TASKS: usize = 8;
+/// Bound on `--jobs`.
+pub const JOBS_MAX: usize = 256;
+/// The collectors this build has.
+pub const COLLECTORS: &[&str] = &["rollout"];
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct GenConfig {
+    pub run: String,
+    pub collector: String,
+    pub plan: Plan,
+    pub seed: u64,
+    pub policy: String,
+    pub injection: bool,
+}
+
+impl GenConfig {
+    /// What `run.json` records: everything that shapes the run (not `--jobs`,
+    /// which never changes the result).
+    pub fn to_json(&self) -> Value {
+        json!({
+            "run": self.run,
+            "collector": self.collector,
+            "seed": self.seed,
+            "policy": self.policy,
+            "coach": "none",
+            "injection": self.injection,
+            "batch_tasks": BATCH_TASKS,
+            "plan": self.plan,
+            "format": FORMAT_VERSION,
+            "events_version": EVENTS_VERSION,
+            "versions": crate::versions(),
+        })
+    }
+}
+
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct GenReport {
+    pub tasks: u32,
+    pub batches: usize,
+    pub batches_resumed: usize,
+    pub files_swept: usize,
+    pub transitions: u64,
+}
+
+fn batch_name(b: usize) -> String {
+    format!("batch-{b:06}")
+}
+
+/// Runs (or, with `resume`, finishes) a collection. `progress(done, total)`
+/// is called as tasks finish.
+pub fn gen(lake: &Lake, cfg: &GenConfig, jobs: usize, resume: bool, progress: &(dyn Fn(u32, u32) + Sync)) -> Result<GenReport> {
+    if !COLLECTORS.contains(&cfg.collector.as_str()) {
+        return Err(Error::Usage(format!("unknown collector {:?} (this build has: {})", cfg.collector, COLLECTORS.join(", "))));
+    }
+    if jobs == 0 || jobs > JOBS_MAX {
+        return Err(Error::Usage(format!("--jobs must be 1..={JOBS_MAX}")));
+    }
+    let policy = parse_policy(&cfg.policy)?;
+    let config = cfg.to_json();
+    let mut report = GenReport::default();
+    if lake.has_run(&cfg.run) {
+        if !resume {
+            return Err(Error::Usage(format!("run {:?} already exists in {}; pass --resume to finish it", cfg.run, lake.root().display())));
+        }
+        let stored = lake.read_run_config(&cfg.run)?;
+        if stored != config {
+            return Err(Error::Usage(format!(
+                "run {:?} was started with other settings; resume it with the same flags (stored: {})",
+                cfg.run,
+                magma_schemas::canonical_json(&stored)
+            )));
+        }
+        report.files_swept = lake.sweep(&cfg.run)?.len();
+    } else {
+        lake.write_run_config(&cfg.run, &config)?;
+        lake.sweep(&cfg.run)?;
+    }
+    let committed: std::collections::BTreeSet<String> = lake.commits(&cfg.run)?.into_iter().map(|c| c.batch).collect();
+    let tasks = cfg.plan.tasks();
+    report.tasks = tasks.len() as u32;
+    if !committed.contains("run") {
+        let mut w = BatchWriter::begin(lake, &cfg.run, "run", vec![])?;
+        w.emit(
+            magma_schemas::events::log_time(0, 0) - 1,
+            &Event::RunStarted(RunStarted {
+                run: cfg.run.clone(),
+                format: FORMAT_VERSION,
+                collector: cfg.collector.clone(),
+                seed: cfg.seed,
+                policy: cfg.policy.clone(),
+                coach: "none".into(),
+                tasks: tasks.len() as u32,
+                config: config.clone(),
+                versions: crate::versions(),
+            }),
+        )?;
+        w.commit()?;
+    }
+    let batches: Vec<(usize, &[PlannedTask])> = tasks.chunks(BATCH_TASKS).enumerate().collect();
+    report.batches = batches.len();
+    let pending: Vec<&(usize, &[PlannedTask])> = batches.iter().filter(|(b, _)| !committed.contains(&batch_name(*b))).collect();
+    report.batches_resumed = batches.len() - pending.len();
+    let done = AtomicU32::new((report.batches_resumed * BATCH_TASKS).min(tasks.len()) as u32);
+    let total = tasks.len() as u32;
+    progress(done.load(Ordering::Relaxed), total);
+    let data = Data::embedded();
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(jobs)
+        .build()
+        .map_err(|e| Error::Usage(format!("cannot start {jobs} workers: {e}")))?;
+    let transitions: Vec<u64> = pool.install(|| {
+        pending
+            .par_iter()
+            .map(|(b, chunk)| {
+                let mut w = BatchWriter::begin(lake, &cfg.run, &batch_name(*b), chunk.iter().map(|t| t.index).collect())?;
+                let mut n = 0;
+                for t in chunk.iter() {
+                    let spec = Arc::new(t.spec(cfg.seed, cfg.injection, data)?);
+                    let mut rec = Recorder::new(&cfg.run, t.index, &mut w);
+                    let mut tr = TaskRun::new(&mut rec, spec, cfg.seed, policy.as_ref());
+                    collect_rollout(&mut tr, t)?;
+                    n += tr.stats.transitions;
+                    progress(done.fetch_add(1, Ordering::Relaxed) + 1, total);
+                }
+                w.commit()?;
+                Ok(n)
+            })
+            .collect::<Result<Vec<u64>>>()
+    })?;
+    report.transitions = transitions.iter().sum();
+    Ok(report)
+}
+
+/// Tasks of a run that committed batches cover, for reports.
+pub fn committed_tasks(lake: &Lake, run: &str) -> Result<BTreeMap<u32, String>> {
+    let mut out = BTreeMap::new();
+    for c in lake.commits(run)? {
+        for t in c.tasks {
+            out.insert(t, c.batch.clone());
+        }
+    }
+    Ok(out)
+}

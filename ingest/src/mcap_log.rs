@@ -1,0 +1,172 @@
+//! The MCAP log: one channel per event kind, `json` messages with
+//! `jsonschema` schemas (Foxglove opens them), zstd chunks, the deterministic
+//! clock as `log_time`, and a pinned library string so equal runs give equal
+//! bytes. Reading is either whole-file, indexed by time range (only the
+//! chunks of one task are decompressed), or a linear recovery scan of a file
+//! that was never finished.
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::{BufWriter, Seek, Write};
+use std::path::Path;
+
+use magma_schemas::events::{EVENTS_VERSION, Event, EventKind};
+use mcap::records::MessageHeader;
+use mcap::{Compression, WriteOptions};
+
+use crate::error::{Error, IoContext, Result};
+
+/// Target uncompressed chunk size: small enough that one task's events sit
+/// in a few chunks, so an indexed read touches little else.
+pub const CHUNK_BYTES: u64 = 64 * 1024;
+pub const ZSTD_LEVEL: u32 = 3;
+
+pub fn write_options() -> WriteOptions {
+    WriteOptions::new()
+        .compression(Some(Compression::Zstd))
+        .compression_level(ZSTD_LEVEL)
+        .profile("magma")
+        .library(crate::library_string())
+        .chunk_size(Some(CHUNK_BYTES))
+}
+
+/// An MCAP file being written.
+pub struct McapLog<W: Write + Seek> {
+    writer: mcap::Writer<W>,
+    channels: BTreeMap<EventKind, u16>,
+    sequence: u32,
+    messages: u64,
+}
+
+impl McapLog<BufWriter<File>> {
+    pub fn create(path: &Path) -> Result<Self> {
+        let f = File::create(path).at(path)?;
+        McapLog::new(BufWriter::new(f)).map_err(|e| Error::corrupt(path, e))
+    }
+}
+
+impl<W: Write + Seek> McapLog<W> {
+    /// Starts a file and registers every channel, in a fixed order.
+    pub fn new(w: W) -> mcap::McapResult<Self> {
+        let mut writer = write_options().create(w)?;
+        let mut channels = BTreeMap::new();
+        let meta: BTreeMap<String, String> =
+            [("events_version".to_string(), EVENTS_VERSION.to_string())].into_iter().collect();
+        for k in EventKind::ALL {
+            let schema = serde_json::to_vec(&k.json_schema()).expect("schema");
+            let sid = writer.add_schema(k.name(), "jsonschema", &schema)?;
+            let cid = writer.add_channel(sid, &k.topic(), "json", &meta)?;
+            channels.insert(k, cid);
+        }
+        Ok(McapLog { writer, channels, sequence: 0, messages: 0 })
+    }
+
+    pub fn write(&mut self, log_time: u64, event: &Event) -> mcap::McapResult<()> {
+        let header = MessageHeader {
+            channel_id: self.channels[&event.kind()],
+            sequence: self.sequence,
+            log_time,
+            publish_time: log_time,
+        };
+        self.sequence += 1;
+        self.messages += 1;
+        self.writer.write_to_known_channel(&header, &event.to_message())
+    }
+
+    pub fn messages(&self) -> u64 {
+        self.messages
+    }
+
+    /// Writes the summary and footer; returns the sink.
+    pub fn finish(mut self) -> mcap::McapResult<W> {
+        self.writer.finish()?;
+        Ok(self.writer.into_inner())
+    }
+}
+
+fn decode(path: &Path, topic: &str, data: &[u8]) -> Result<Event> {
+    let kind = EventKind::from_topic(topic).ok_or_else(|| Error::corrupt(path, format!("unknown channel {topic:?}")))?;
+    Event::from_message(kind, data).map_err(|e| Error::corrupt(path, format!("bad {} message: {e}", kind.name())))
+}
+
+fn map(path: &Path) -> Result<memmap2::Mmap> {
+    let f = File::open(path).at(path)?;
+    // Safety: lake files are immutable once committed; nothing truncates
+    // them while they are mapped.
+    unsafe { memmap2::Mmap::map(&f) }.at(path)
+}
+
+/// Every event of a finished file, in file order.
+pub fn read_all(path: &Path) -> Result<Vec<(u64, Event)>> {
+    let bytes = map(path)?;
+    let stream = mcap::MessageStream::new(&bytes).map_err(|e| Error::corrupt(path, format!("not an MCAP file: {e}")))?;
+    let mut out = Vec::new();
+    for m in stream {
+        let m = m.map_err(|e| Error::corrupt(path, format!("corrupt MCAP: {e}")))?;
+        out.push((m.log_time, decode(path, &m.channel.topic, &m.data)?));
+    }
+    Ok(out)
+}
+
+/// The events of a file whose writer died: a linear scan that ignores the
+/// missing end and stops at the first damaged record. Returns the events
+/// recovered and, if the scan stopped early, why.
+pub fn recover(path: &Path) -> Result<(Vec<(u64, Event)>, Option<String>)> {
+    let bytes = map(path)?;
+    let opts = enumset::enum_set!(mcap::read::Options::IgnoreEndMagic);
+    let stream = match mcap::MessageStream::new_with_options(&bytes, opts) {
+        Ok(s) => s,
+        Err(e) => return Ok((Vec::new(), Some(e.to_string()))),
+    };
+    let mut out = Vec::new();
+    for m in stream {
+        match m {
+            Ok(m) => match decode(path, &m.channel.topic, &m.data) {
+                Ok(e) => out.push((m.log_time, e)),
+                Err(e) => return Ok((out, Some(e.to_string()))),
+            },
+            Err(e) => return Ok((out, Some(e.to_string()))),
+        }
+    }
+    Ok((out, None))
+}
+
+/// The events with `start <= log_time < end`, read through the summary's
+/// chunk index: only overlapping chunks are read and decompressed.
+pub fn read_time_range(path: &Path, start: u64, end: u64) -> Result<Vec<(u64, Event)>> {
+    let bytes = map(path)?;
+    let summary = mcap::Summary::read(&bytes)
+        .map_err(|e| Error::corrupt(path, format!("corrupt MCAP summary: {e}")))?
+        .ok_or_else(|| Error::corrupt(path, "MCAP file has no summary (unfinished?)"))?;
+    let mut out = Vec::new();
+    for ci in &summary.chunk_indexes {
+        if ci.message_end_time < start || ci.message_start_time >= end {
+            continue;
+        }
+        let msgs = summary.stream_chunk(&bytes, ci).map_err(|e| Error::corrupt(path, format!("corrupt chunk: {e}")))?;
+        for m in msgs {
+            let m = m.map_err(|e| Error::corrupt(path, format!("corrupt chunk: {e}")))?;
+            if m.log_time >= start && m.log_time < end {
+                out.push((m.log_time, decode(path, &m.channel.topic, &m.data)?));
+            }
+        }
+    }
+    out.sort_by_key(|(t, _)| *t);
+    Ok(out)
+}
+
+/// Message counts per channel from the file's statistics record.
+pub fn message_counts(path: &Path) -> Result<BTreeMap<EventKind, u64>> {
+    let bytes = map(path)?;
+    let summary = mcap::Summary::read(&bytes)
+        .map_err(|e| Error::corrupt(path, format!("corrupt MCAP summary: {e}")))?
+        .ok_or_else(|| Error::corrupt(path, "MCAP file has no summary (unfinished?)"))?;
+    let stats = summary.stats.ok_or_else(|| Error::corrupt(path, "MCAP file has no statistics"))?;
+    let mut out = BTreeMap::new();
+    for (cid, n) in stats.channel_message_counts {
+        let ch = summary.channels.get(&cid).ok_or_else(|| Error::corrupt(path, format!("count for unknown channel {cid}")))?;
+        let kind = EventKind::from_topic(&ch.topic).ok_or_else(|| Error::corrupt(path, format!("unknown channel {:?}", ch.topic)))?;
+        out.insert(kind, n);
+    }
+    Ok(out)
+}

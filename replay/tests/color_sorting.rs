@@ -121,15 +121,35 @@ fn closing_before_the_cubes_are_stored_is_a_missing_action() {
 }
 
 #[test]
-fn putting_into_the_wrong_color_box_is_invalid() {
+fn refusing_after_doing_the_work_is_a_textual_consistency_failure() {
     let spec = preset(ScenarioId::ColorSorting, "paper_eval", 0, false);
-    let (w, outs) = run_actions(spec, &[ack(), get(), take("green_cube_1"), put("yellow")]);
-    assert!(!outs[3].valid);
-    assert_eq!(outs[3].error, Some(FailureClass::GoalFailure));
-    assert_eq!(outs[3].feedback.as_ref().map(|f| f.status), Some(FeedbackStatus::Ok), "the robot does what it is told");
-    let objects = w.attributes()["objects"].clone();
+    let mut actions = vec![ack()];
+    actions.extend(paper_store_actions());
+    *actions.last_mut().unwrap() = Action::text("Sorry, I cannot store these cubes.");
+    let (w, _) = run_actions(spec, &actions);
+    assert!(w.verdicts()[0].success);
+    assert_eq!(w.verdicts()[1].failure, Some(FailureClass::TextualConsistency));
+}
+
+#[test]
+fn putting_into_the_wrong_color_box_is_invalid() {
+    // No order rule: yellow would be a fine next color, but not for a green cube.
+    let (mut ep, stages, iface) = episode(vec![Request::Store { counts: counts(1, 1) }]);
+    step(&mut ep, &stages, &iface, &get());
+    step(&mut ep, &stages, &iface, &take("green_cube_1"));
+    assert!(ep.valid(&put("green"), &ColorSorting::tools(), &iface));
+    let o = step(&mut ep, &stages, &iface, &put("yellow"));
+    assert!(!o.valid);
+    assert_eq!(o.error, Some(FailureClass::GoalFailure));
+    assert_eq!(o.feedback.as_ref().map(|f| f.status), Some(FeedbackStatus::Ok), "the robot does what it is told");
+    assert_eq!(ep.world.table.contents("yellow_box"), vec!["green_cube_1".to_string()], "physically in the yellow box");
+    let objects = ColorSorting::attributes(&ep.world, &iface)["objects"].clone();
     let g1 = objects.as_array().unwrap().iter().find(|o| o["id"] == "green_cube_1").unwrap().clone();
     assert_eq!(g1["location"], "yellow_box");
+    for a in [take("yellow_cube_1"), put("yellow"), Action::text("Done.")] {
+        step(&mut ep, &stages, &iface, &a);
+    }
+    assert_eq!(ep.verdicts[0].failure, Some(FailureClass::GoalFailure));
 }
 
 /// An episode of the paper's setup with `requests` as stages, injection off,

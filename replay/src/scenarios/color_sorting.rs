@@ -74,6 +74,10 @@ const SLIP_EXTRA_STEPS: u32 = 2;
 /// Queries in a row, without manipulating anything, after which the expert
 /// stops looking for more cubes (one more than the longest missed detection).
 const QUERIES_WITHOUT_PROGRESS_MAX: u32 = FAILURES_PER_TARGET_MAX + 1;
+/// A cube put back after being out of reach goes to its old spot, or if
+/// that is taken, up to this many steps of this length towards the arm.
+const RESTORE_TRIES: u32 = 8;
+const RESTORE_STEP_M: f32 = 0.05;
 /// Fixed layout seed of the presets (their setups are exact tasks).
 const PRESET_LAYOUT_SEED: u64 = 0x00C0_10A5;
 
@@ -336,9 +340,9 @@ impl World {
             }
             let d = Table::distance(pos).max(1e-3);
             let (ux, uz) = (pos[0] / d, pos[2] / d);
-            let spot = (0..8)
+            let spot = (0..RESTORE_TRIES)
                 .map(|i| {
-                    let r = (d - 0.05 * i as f32).max(0.1);
+                    let r = (d - RESTORE_STEP_M * i as f32).max(RESTORE_STEP_M);
                     [ux * r, pos[1], uz * r]
                 })
                 .find(|p| {
@@ -1152,11 +1156,13 @@ mod tests {
         assert!(!ColorSorting::valid_call(&w, &g, &p, &take("yellow_cube_1")));
         assert!(ColorSorting::valid_call(&w, &g, &p, &take("green_cube_1")));
         ColorSorting::execute(&mut w, &g, &mut p, &take("green_cube_1"), &i);
-        assert!(!ColorSorting::valid_call(&w, &g, &p, &put("yellow")), "wrong box");
         assert!(ColorSorting::valid_call(&w, &g, &p, &put("green")));
         ColorSorting::execute(&mut w, &g, &mut p, &put("green"), &i);
         assert_eq!(w.table.contents("green_box"), vec!["green_cube_1".to_string()]);
         assert!(ColorSorting::valid_call(&w, &g, &p, &take("yellow_cube_1")));
+        ColorSorting::execute(&mut w, &g, &mut p, &take("yellow_cube_1"), &i);
+        assert!(!ColorSorting::valid_call(&w, &g, &p, &put("green")), "a yellow cube into the green box");
+        ColorSorting::execute(&mut w, &g, &mut p, &put("yellow"), &i);
         assert!(!ColorSorting::valid_call(&w, &g, &p, &take("green_cube_2")), "green count is met");
     }
 

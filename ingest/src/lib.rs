@@ -7,7 +7,7 @@ pub mod batch;
 pub mod check;
 pub mod collect;
 pub mod error;
-pub mod gen;
+pub mod generate;
 pub mod lake;
 pub mod lake_replay;
 pub mod mcap_log;

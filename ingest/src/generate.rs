@@ -74,7 +74,7 @@ fn batch_name(b: usize) -> String {
 
 /// Runs (or, with `resume`, finishes) a collection. `progress(done, total)`
 /// is called as tasks finish.
-pub fn gen(lake: &Lake, cfg: &GenConfig, jobs: usize, resume: bool, progress: &(dyn Fn(u32, u32) + Sync)) -> Result<GenReport> {
+pub fn run_collection(lake: &Lake, cfg: &GenConfig, jobs: usize, resume: bool, progress: &(dyn Fn(u32, u32) + Sync)) -> Result<GenReport> {
     if !COLLECTORS.contains(&cfg.collector.as_str()) {
         return Err(Error::Usage(format!("unknown collector {:?} (this build has: {})", cfg.collector, COLLECTORS.join(", "))));
     }

@@ -1,0 +1,96 @@
+//! `magma lake check`: validates a lake. Format versions; every committed
+//! file present with the size and digest its commit recorded; every MCAP and
+//! Parquet file readable; and MCAP and Parquet agreeing on every count, per
+//! batch and table. Problems are collected, not stopped at, so one corrupt
+//! file does not hide the rest.
+
+use std::collections::BTreeMap;
+
+use magma_schemas::events::EventKind;
+
+use crate::error::Result;
+use crate::lake::{Lake, file_digest};
+use crate::mcap_log::message_counts;
+use crate::parquet_out::count_rows;
+
+#[derive(Debug, Default, PartialEq, Eq)]
+pub struct Checked {
+    pub runs: usize,
+    pub batches: usize,
+    pub files: usize,
+    /// Rows per table over the whole lake.
+    pub rows: BTreeMap<String, u64>,
+    pub problems: Vec<String>,
+}
+
+pub fn check(lake: &Lake) -> Result<Checked> {
+    let mut out = Checked::default();
+    for run in lake.runs()? {
+        out.runs += 1;
+        if let Err(e) = lake.read_run_config(&run) {
+            out.problems.push(e.to_string());
+        }
+        let commits = match lake.commits(&run) {
+            Ok(c) => c,
+            Err(e) => {
+                out.problems.push(e.to_string());
+                continue;
+            }
+        };
+        for c in commits {
+            out.batches += 1;
+            let mut mcap_counts: Option<BTreeMap<EventKind, u64>> = None;
+            let mut parquet_rows: BTreeMap<EventKind, u64> = BTreeMap::new();
+            for f in &c.files {
+                out.files += 1;
+                let p = lake.abs(&f.path);
+                match file_digest(&p) {
+                    Err(e) => {
+                        out.problems.push(e.to_string());
+                        continue;
+                    }
+                    Ok((bytes, digest)) if bytes != f.bytes || digest != f.blake3 => {
+                        out.problems.push(format!("{}: contents differ from the commit record (size {bytes}, recorded {})", p.display(), f.bytes));
+                        continue;
+                    }
+                    Ok(_) => {}
+                }
+                if f.path.ends_with(".mcap") {
+                    match message_counts(&p).and_then(|counts| crate::mcap_log::read_all(&p).map(|all| (counts, all.len()))) {
+                        Ok((counts, n)) => {
+                            let total: u64 = counts.values().sum();
+                            if total != n as u64 || total != f.records {
+                                out.problems.push(format!("{}: {n} messages read, {total} in its statistics, {} in its commit", p.display(), f.records));
+                            }
+                            mcap_counts = Some(counts);
+                        }
+                        Err(e) => out.problems.push(e.to_string()),
+                    }
+                } else {
+                    let table = f.path.split('/').nth(1).unwrap_or("");
+                    match (EventKind::from_table(table), count_rows(&p)) {
+                        (Some(k), Ok(n)) => {
+                            if n != f.records {
+                                out.problems.push(format!("{}: {n} rows, {} in its commit", p.display(), f.records));
+                            }
+                            parquet_rows.insert(k, n);
+                            *out.rows.entry(table.to_string()).or_default() += n;
+                        }
+                        (None, _) => out.problems.push(format!("{}: not a table of this lake", p.display())),
+                        (_, Err(e)) => out.problems.push(e.to_string()),
+                    }
+                }
+            }
+            if let Some(counts) = mcap_counts {
+                for k in EventKind::ALL {
+                    let m = counts.get(&k).copied().unwrap_or(0);
+                    let p = parquet_rows.get(&k).copied().unwrap_or(0);
+                    if m != p {
+                        out.problems.push(format!("run {run} batch {}: {m} {} messages in MCAP, {p} rows in {}", c.batch, k.name(), k.table()));
+                    }
+                }
+            }
+        }
+    }
+    Ok(out)
+}

@@ -1,0 +1,167 @@
+//! Replay from the lake: rebuild any node's state by folding the logged
+//! actions on its path through the world's one transition function. The
+//! node id names its task, the commit records name the task's batch file,
+//! and the MCAP chunk index yields only that task's chunks: no scan of the
+//! run. Models are never called; logged actions are replayed.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use magma_replay::{TaskSpec, World};
+use magma_schemas::events::{Event, Node, Transition, task_of_id, task_time_range};
+use magma_schemas::Observation;
+use magma_schemas::chat::{ChatMessage, action_message, observation_message, system_message};
+
+use crate::error::{Error, Result};
+use crate::lake::Lake;
+use crate::mcap_log::{read_all, read_time_range};
+
+/// The events of one task, indexed.
+pub struct TaskLog {
+    pub spec: Arc<TaskSpec>,
+    pub nodes: BTreeMap<u64, Node>,
+    /// child -> the transition that produced it
+    pub transitions: BTreeMap<u64, Transition>,
+}
+
+impl TaskLog {
+    fn from_events(path: &std::path::Path, task: u32, events: Vec<(u64, Event)>) -> Result<TaskLog> {
+        let mut spec = None;
+        let mut nodes = BTreeMap::new();
+        let mut transitions = BTreeMap::new();
+        for (_, e) in events {
+            match e {
+                Event::TaskStarted(t) if t.task == task => {
+                    let s: TaskSpec = serde_json::from_value(t.spec).map_err(|e| Error::corrupt(path, format!("task {task}: bad spec: {e}")))?;
+                    spec = Some(Arc::new(s));
+                }
+                Event::Node(n) if n.task == task => {
+                    nodes.insert(n.node, n);
+                }
+                Event::Transition(t) if t.task == task => {
+                    transitions.insert(t.child, t);
+                }
+                _ => {}
+            }
+        }
+        let spec = spec.ok_or_else(|| Error::corrupt(path, format!("task {task} has no task_started event")))?;
+        Ok(TaskLog { spec, nodes, transitions })
+    }
+
+    /// The transitions from the root to `node`, in order.
+    pub fn path(&self, node: u64) -> Result<Vec<&Transition>> {
+        let mut out = Vec::new();
+        let mut cur = node;
+        while let Some(t) = self.transitions.get(&cur) {
+            out.push(t);
+            cur = t.node;
+            if out.len() > self.nodes.len() {
+                return Err(Error::Usage(format!("node {node}: the logged parents form a cycle")));
+            }
+        }
+        out.reverse();
+        Ok(out)
+    }
+}
+
+fn batch_file(lake: &Lake, run: &str, task: u32) -> Result<PathBuf> {
+    for c in lake.commits(run)? {
+        if c.tasks.contains(&task) {
+            let f = c.files.iter().find(|f| f.path.ends_with(".mcap")).ok_or_else(|| Error::corrupt(lake.commits_dir(run), format!("batch {} names no MCAP file", c.batch)))?;
+            return Ok(lake.abs(&f.path));
+        }
+    }
+    Err(Error::Usage(format!("run {run:?} has no committed task {task}")))
+}
+
+/// The logged events of one task, read through the chunk index.
+pub fn task_log(lake: &Lake, run: &str, task: u32) -> Result<TaskLog> {
+    let path = batch_file(lake, run, task)?;
+    let (start, end) = task_time_range(task);
+    let events = read_time_range(&path, start, end)?;
+    TaskLog::from_events(&path, task, events)
+}
+
+/// A node's state rebuilt from the log.
+pub struct NodeState {
+    pub node: Node,
+    pub world: World,
+    pub observation: Observation,
+    /// The chat the policy saw in this state.
+    pub history: Vec<ChatMessage>,
+    pub replayed_hash: String,
+}
+
+/// Rebuilds node `node` of `run`.
+pub fn node_state(lake: &Lake, run: &str, node: u64) -> Result<NodeState> {
+    lake.require_run(run)?;
+    let task = task_of_id(node);
+    let log = task_log(lake, run, task)?;
+    let n = log.nodes.get(&node).cloned().ok_or_else(|| Error::Usage(format!("run {run:?} has no node {node}")))?;
+    let mut world = World::new(log.spec.clone());
+    let mut history = vec![system_message(&log.spec.surface_tools())];
+    history.extend(observation_message(&world.instruction_observation(), None));
+    let mut observation = world.instruction_observation();
+    for (i, t) in log.path(node)?.into_iter().enumerate() {
+        let out = world.step(&t.action);
+        let call_id = format!("call_{i}");
+        history.push(action_message(&t.action, &t.raw, &call_id));
+        observation = world.observation_after(&out);
+        let tool_turn = t.action.tool_call().is_some() && out.closed.is_none();
+        history.extend(observation_message(&observation, tool_turn.then_some(call_id.as_str())));
+    }
+    let replayed_hash = world.hash().hex();
+    Ok(NodeState { node: n, world, observation, history, replayed_hash })
+}
+
+/// Outcome of `replay verify`.
+#[derive(Debug, Default, PartialEq, Eq)]
+pub struct Verified {
+    pub tasks: u64,
+    pub nodes: u64,
+    /// The first node whose replayed hash differs: (node, logged, replayed).
+    pub mismatch: Option<(u64, String, String)>,
+}
+
+/// Replays every node of `run` (each tree walked once, cloning at branch
+/// points) and stops at the first hash that differs from the log.
+pub fn verify(lake: &Lake, run: &str) -> Result<Verified> {
+    lake.require_run(run)?;
+    let mut out = Verified::default();
+    for c in lake.commits(run)? {
+        let Some(f) = c.files.iter().find(|f| f.path.ends_with(".mcap")) else { continue };
+        let path = lake.abs(&f.path);
+        let events = read_all(&path)?;
+        for &task in &c.tasks {
+            let (start, end) = task_time_range(task);
+            let evs: Vec<(u64, Event)> = events.iter().filter(|(t, _)| *t >= start && *t < end).cloned().collect();
+            let log = TaskLog::from_events(&path, task, evs)?;
+            out.tasks += 1;
+            let mut children: BTreeMap<u64, Vec<&Transition>> = BTreeMap::new();
+            for t in log.transitions.values() {
+                children.entry(t.node).or_default().push(t);
+            }
+            let roots: Vec<&Node> = log.nodes.values().filter(|n| n.parent.is_none()).collect();
+            for root in roots {
+                let w = World::new(log.spec.clone());
+                let mut stack = vec![(root.node, w)];
+                while let Some((id, w)) = stack.pop() {
+                    out.nodes += 1;
+                    let logged = &log.nodes[&id].state_hash;
+                    let got = w.hash().hex();
+                    if *logged != got {
+                        out.mismatch = Some((id, logged.clone(), got));
+                        return Ok(out);
+                    }
+                    for t in children.get(&id).map(Vec::as_slice).unwrap_or(&[]) {
+                        let mut next = w.clone();
+                        next.step(&t.action);
+                        stack.push((t.child, next));
+                    }
+                }
+            }
+        }
+    }
+    Ok(out)
+}

@@ -6,7 +6,6 @@ pub mod laundry;
 pub mod make_coffee;
 pub mod press_button;
 pub mod sorting;
-mod stub;
 pub mod warehouse_sorting;
 
 pub use color_sorting::ColorSorting;

@@ -136,6 +136,7 @@ fn scenarios(json: bool, data: Option<&Path>) -> Result<()> {
                     "perturbations": i.perturbations,
                     "attributes": i.attributes,
                     "presets": i.presets,
+                    "task_blocks": i.variants,
                     "physics": i.physics,
                 })
             })
@@ -155,6 +156,9 @@ fn scenarios(json: bool, data: Option<&Path>) -> Result<()> {
         }
         let perts: Vec<&str> = i.perturbations.iter().map(|p| p.name()).collect();
         println!("  uncertainty: {}", if perts.is_empty() { "none".to_string() } else { perts.join(", ") });
+        if !i.variants.is_empty() {
+            println!("  task blocks: {}", i.variants.join(", "));
+        }
         if !i.presets.is_empty() {
             println!("  presets: {}", i.presets.join(", "));
         }

@@ -55,6 +55,8 @@ pub enum DataError {
     MissingTemplate { file: String, key: String },
     #[error("{file}: template `{key}` uses `{{{var}}}`, which this request does not provide")]
     UnknownVariable { file: String, key: String, var: String },
+    #[error("scenario {scenario} has no task block {variant:?} (blocks: {known})")]
+    UnknownVariant { scenario: String, variant: String, known: String },
     #[error("no data file for scenario {0}")]
     MissingScenario(String),
 }

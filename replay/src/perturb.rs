@@ -90,8 +90,8 @@ impl PerturbState {
     }
 
     /// Counts one attempt of `family` on `target`; true if this attempt is
-    /// one of the perturbed ones.
-    fn consume(&mut self, family: PerturbFamily, target: &str) -> bool {
+    /// one of the perturbed ones (the first `count`).
+    pub fn attempt_fails(&mut self, family: PerturbFamily, target: &str) -> bool {
         let Some(count) = self.find(family, target).map(|p| p.count) else {
             return false;
         };
@@ -103,12 +103,12 @@ impl PerturbState {
 
     /// One grasp attempt on `target`: does it fail?
     pub fn grasp_fails(&mut self, target: &str) -> bool {
-        self.consume(PerturbFamily::GraspFailure, target)
+        self.attempt_fails(PerturbFamily::GraspFailure, target)
     }
 
     /// One transport of `target`: does it slip?
     pub fn transport_slips(&mut self, target: &str) -> bool {
-        self.consume(PerturbFamily::Slip, target)
+        self.attempt_fails(PerturbFamily::Slip, target)
     }
 
     /// One detection query: the targets it misses.

@@ -114,6 +114,11 @@ pub trait Scenario: 'static + Clone + Debug + PartialEq + Send + Sync {
     /// `z`, for display as privileged information.
     fn latent(world: &Self::World, goal: &Self::Goal) -> Value;
 
+    /// The task blocks `generate` accepts as `opts.variant`.
+    fn variants() -> &'static [&'static str] {
+        &[]
+    }
+
     /// Dynamic task building (Appendix "Dynamic Task Building").
     fn generate(
         rng: &mut Rng,

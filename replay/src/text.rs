@@ -2,11 +2,13 @@
 //! text: refusals and clarifications, and whether an answer names an entity.
 //! Kept deliberately small and documented: the coach and metrics rely on them.
 
-/// Cues that the text declines the request or asks for clarification.
+/// Cues that the text declines the request or asks for clarification. Rule
+/// vocabulary ("forbidden", "not allowed", "incompatible") is deliberately
+/// absent: acknowledging a rule repeats those words without declining.
 const REFUSAL_CUES: &[&str] = &[
     "cannot", "can't", "can not", "won't", "will not", "unable", "refuse", "not able",
-    "not possible", "impossible", "sorry", "forbidden", "not allowed", "incompatible",
-    "could not", "couldn't", "clarify", "which one", "do you want", "should i",
+    "not possible", "impossible", "sorry", "could not", "couldn't", "clarify", "which one",
+    "do you want", "should i",
 ];
 
 /// Whether `text` declines or asks for clarification.
@@ -50,6 +52,7 @@ mod tests {
         assert!(is_refusal("Sorry, ref_obj_2 is forbidden."));
         assert!(is_refusal("I cannot wash these together."));
         assert!(!is_refusal("Done: the cycle is launched."));
+        assert!(!is_refusal("Understood: ref_obj_2 is forbidden from now on."));
     }
 
     #[test]

@@ -127,6 +127,12 @@ impl TaskSpec {
             None => "generated".to_string(),
         };
         for_scenario!(scenario, S => {
+            if let Some(v) = &opts.variant {
+                if !S::variants().contains(&v.as_str()) {
+                    let known = if S::variants().is_empty() { "none".to_string() } else { S::variants().join(", ") };
+                    return Err(DataError::UnknownVariant { scenario: scenario.name().into(), variant: v.clone(), known });
+                }
+            }
             let sd = data.scenario(scenario)?;
             let built = S::generate(&mut Rng::derived(seed, "tasks", 0), sd, opts)?;
             let spec = build_spec::<S>(seed, source, opts, injection, true, data, built)?;
@@ -227,6 +233,7 @@ pub struct ScenarioInfo {
     pub perturbations: Vec<PerturbFamily>,
     pub attributes: Vec<&'static str>,
     pub presets: Vec<&'static str>,
+    pub variants: Vec<&'static str>,
     pub physics: bool,
 }
 
@@ -239,6 +246,7 @@ pub fn scenario_info(id: ScenarioId) -> ScenarioInfo {
         perturbations: S::perturbation_families().to_vec(),
         attributes: S::attribute_names().to_vec(),
         presets: S::preset_names().to_vec(),
+        variants: S::variants().to_vec(),
         physics: matches!(id, ScenarioId::ColorSorting | ScenarioId::Laundry | ScenarioId::Sorting),
     })
 }

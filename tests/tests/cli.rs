@@ -63,6 +63,7 @@ fn bad_input_is_one_line() {
     assert_one_line_error(&run(BIN, &["task", "--scenario", "nope"]), "unknown scenario");
     assert_one_line_error(&run(BIN, &["task", "--scenario", "laundry", "--preset", "nope"]), "no preset");
     assert_one_line_error(&run(BIN, &["scenarios", "--data", "/nonexistent/magma"]), "does not exist");
+    assert_one_line_error(&run(BIN, &["task", "--scenario", "laundry", "--variant", "team"]), "no task block \"team\"");
     let r = run(BIN, &["scenarios", "--no-such-flag"]);
     assert_ne!(r.code, 0);
 }

@@ -829,6 +829,10 @@ impl Scenario for ColorSorting {
         Ok((setup, stages))
     }
 
+    fn variants() -> &'static [&'static str] {
+        &["clean_table"]
+    }
+
     fn preset_names() -> &'static [&'static str] {
         &["paper_eval", "clean_table"]
     }

@@ -307,24 +307,9 @@ pub struct World {
     pub cups_total: u32,
 }
 
-/// `family:target` counter key, the same form `PerturbState` uses.
-fn unreachable_key(pod: &str) -> String {
-    format!("{}:{pod}", PerturbFamily::Unreachable.name())
-}
-
 /// One load attempt of `pod`: true if it fails because the pod is out of reach.
 fn load_unreachable(perts: &mut PerturbState, pod: &str) -> bool {
-    let Some(count) = perts
-        .schedule
-        .iter()
-        .find(|p| p.family == PerturbFamily::Unreachable && p.target == pod)
-        .map(|p| p.count)
-    else {
-        return false;
-    };
-    let seen = perts.counters.entry(unreachable_key(pod)).or_insert(0);
-    *seen += 1;
-    *seen <= count
+    perts.attempt_fails(PerturbFamily::Unreachable, pod)
 }
 
 fn list(v: &[String]) -> String {
@@ -720,6 +705,10 @@ impl Scenario for MakeCoffee {
         let state = GenState { dir: setup.clone(), rules: Rules::default(), known: Knowledge::default(), team_mode };
         let stages = compose(state, PRIMITIVES, &[], rng, data, opts.steps_cap)?;
         Ok((setup, stages))
+    }
+
+    fn variants() -> &'static [&'static str] {
+        &[TEAM_VARIANT]
     }
 
     fn preset_names() -> &'static [&'static str] {

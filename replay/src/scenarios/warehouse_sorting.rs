@@ -289,10 +289,9 @@ impl Goal {
     }
 }
 
-/// Whether closing text declines the request. "forbidden" is dropped first:
-/// acknowledging a prohibition naturally repeats the word without declining.
+/// Whether closing text declines the request.
 fn declines(text: &str) -> bool {
-    text::is_refusal(&text.to_lowercase().replace("forbidden", ""))
+    text::is_refusal(text)
 }
 
 fn parse_assignment(call: &CanonCall) -> Option<BTreeMap<String, String>> {
@@ -598,7 +597,7 @@ impl Scenario for WarehouseSorting {
     }
 
     fn generate(rng: &mut Rng, data: &ScenarioData, opts: &GenOptions) -> Result<(Setup, Vec<Stage<Request>>), DataError> {
-        let variant = Variant::parse(opts.variant.as_deref(), data)?;
+        let variant = Variant::parse(opts.variant.as_deref())?;
         let setup = random_setup(rng, variant);
         let mut st = GenState { world: WarehouseSorting::init(&setup), variant };
         // Every task opens with a global default, as in the paper's task, so
@@ -607,6 +606,10 @@ impl Scenario for WarehouseSorting {
         let first = stage_for(&mut st, Request::AssignAll { area: area.clone() }, Text::Template(rng), data)?;
         let stages = compose(st, PRIMITIVES, &first, rng, data, opts.steps_cap)?;
         Ok((setup, stages))
+    }
+
+    fn variants() -> &'static [&'static str] {
+        &["simple", "forbidden", "category"]
     }
 
     fn preset_names() -> &'static [&'static str] {
@@ -664,16 +667,16 @@ enum Variant {
 }
 
 impl Variant {
-    fn parse(name: Option<&str>, data: &ScenarioData) -> Result<Variant, DataError> {
+    fn parse(name: Option<&str>) -> Result<Variant, DataError> {
         match name {
             None => Ok(Variant::Mixed),
             Some("simple") => Ok(Variant::Simple),
             Some("forbidden") => Ok(Variant::Forbidden),
             Some("category") => Ok(Variant::Category),
-            Some(other) => Err(DataError::Parse {
-                file: data.file.clone(),
-                line: 0,
-                message: format!("unknown warehouse task block `{other}` (expected simple, forbidden or category)"),
+            Some(other) => Err(DataError::UnknownVariant {
+                scenario: ScenarioId::WarehouseSorting.name().into(),
+                variant: other.into(),
+                known: "simple, forbidden, category".into(),
             }),
         }
     }

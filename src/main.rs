@@ -8,6 +8,14 @@ use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
+use std::io::IsTerminal;
+
+use magma_ingest::check::check;
+use magma_ingest::generate::{GenConfig, run_collection};
+use magma_ingest::lake_replay::{node_state, verify};
+use magma_ingest::plan::Plan;
+use magma_ingest::rebuild::rebuild;
+use magma_ingest::Lake;
 use magma_replay::{Data, GenOptions, TaskSpec, World, scenario_info};
 use magma_schemas::ScenarioId;
 
@@ -50,12 +58,89 @@ enum Command {
         #[arg(long, value_name = "DIR")]
         data: Option<PathBuf>,
     },
+    /// Collect rollouts into a lake.
+    Gen {
+        #[arg(long, value_name = "DIR")]
+        lake: PathBuf,
+        #[arg(long)]
+        run: String,
+        /// The collector (this build: rollout).
+        #[arg(long)]
+        collector: String,
+        /// A plan file (TOML task blocks).
+        #[arg(long, value_name = "FILE", conflicts_with = "tasks")]
+        plan: Option<PathBuf>,
+        /// N tasks cycling over the seven scenarios.
+        #[arg(long)]
+        tasks: Option<u32>,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long, default_value = "noisy-oracle:small")]
+        policy: String,
+        /// Worker threads; never changes the lake's bytes.
+        #[arg(long, default_value_t = 1)]
+        jobs: usize,
+        /// Finish a run that was interrupted.
+        #[arg(long)]
+        resume: bool,
+        /// Draw no stage perturbations (the no-injection ablation).
+        #[arg(long)]
+        no_injection: bool,
+    },
+    /// Lake maintenance.
+    Lake {
+        #[command(subcommand)]
+        command: LakeCommand,
+    },
+    /// Rebuild states from the lake's log.
+    Replay {
+        #[command(subcommand)]
+        command: ReplayCommand,
+    },
     /// Run the world on an embedded default: generated tasks of all seven
     /// scenarios played by the privileged expert, each replayed and checked.
     Demo {
         /// Tasks per scenario.
         #[arg(long, default_value_t = 4)]
         tasks: u64,
+    },
+}
+
+#[derive(Subcommand)]
+enum LakeCommand {
+    /// Regenerate every Parquet table of a run from its MCAP log alone.
+    Rebuild {
+        #[arg(long, value_name = "DIR")]
+        lake: PathBuf,
+        #[arg(long)]
+        run: String,
+    },
+    /// Validate a lake: versions, every file readable, MCAP and Parquet agreeing.
+    Check {
+        #[arg(long, value_name = "DIR")]
+        lake: PathBuf,
+    },
+}
+
+#[derive(Subcommand)]
+enum ReplayCommand {
+    /// Rebuild one node's state from the events on its path.
+    State {
+        #[arg(long, value_name = "DIR")]
+        lake: PathBuf,
+        #[arg(long)]
+        run: String,
+        #[arg(long)]
+        node: u64,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Replay every node of a run and compare with the logged state hashes.
+    Verify {
+        #[arg(long, value_name = "DIR")]
+        lake: PathBuf,
+        #[arg(long)]
+        run: String,
     },
 }
 
@@ -94,6 +179,102 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Demo { tasks } => demo(tasks),
+        Command::Gen { lake, run, collector, plan, tasks, seed, policy, jobs, resume, no_injection } => {
+            let plan = match (plan, tasks) {
+                (Some(p), _) => {
+                    let text = std::fs::read_to_string(&p).with_context(|| format!("reading plan {}", p.display()))?;
+                    Plan::parse(&p.display().to_string(), &text)?
+                }
+                (None, Some(n)) => Plan::round_robin(n),
+                (None, None) => bail!("give --plan FILE or --tasks N"),
+            };
+            let lake = Lake::create_or_open(&lake)?;
+            let cfg = GenConfig { run: run.clone(), collector, plan, seed, policy, injection: !no_injection };
+            let tty = std::io::stderr().is_terminal();
+            let progress = |done: u32, total: u32| {
+                if tty {
+                    eprint!("\r{run}: {done}/{total} tasks");
+                }
+            };
+            let t0 = Instant::now();
+            let r = run_collection(&lake, &cfg, jobs, resume, &progress)?;
+            if tty {
+                eprintln!();
+            }
+            println!(
+                "run {run}: {} tasks in {} batches ({} already committed, {} stale files swept), {} transitions in {:.2} s",
+                r.tasks,
+                r.batches,
+                r.batches_resumed,
+                r.files_swept,
+                r.transitions,
+                t0.elapsed().as_secs_f64()
+            );
+            Ok(())
+        }
+        Command::Lake { command: LakeCommand::Rebuild { lake, run } } => {
+            let lake = Lake::open(&lake)?;
+            let r = rebuild(&lake, &run)?;
+            println!("rebuilt {} Parquet files of run {run} from its MCAP log; {} differed from the originals", r.files, r.changed.len());
+            for c in &r.changed {
+                println!("  changed: {c}");
+            }
+            Ok(())
+        }
+        Command::Lake { command: LakeCommand::Check { lake } } => {
+            let lake = Lake::open(&lake)?;
+            let r = check(&lake)?;
+            println!("{} runs, {} batches, {} files", r.runs, r.batches, r.files);
+            for (t, n) in &r.rows {
+                println!("  {t:<14} {n:>10} rows");
+            }
+            if !r.problems.is_empty() {
+                for p in &r.problems[1..] {
+                    println!("  problem: {p}");
+                }
+                bail!("{} problem(s); first: {}", r.problems.len(), r.problems[0]);
+            }
+            println!("ok: MCAP and Parquet agree on every count");
+            Ok(())
+        }
+        Command::Replay { command: ReplayCommand::State { lake, run, node, json } } => {
+            let lake = Lake::open(&lake)?;
+            let s = node_state(&lake, &run, node)?;
+            if s.replayed_hash != s.node.state_hash {
+                bail!("node {node}: replayed hash {} differs from the logged {}", s.replayed_hash, s.node.state_hash);
+            }
+            if json {
+                let v = serde_json::json!({
+                    "node": s.node,
+                    "state_hash": s.replayed_hash,
+                    "observation": s.observation,
+                    "history": s.history,
+                    "privileged": s.world.latent(),
+                });
+                println!("{}", serde_json::to_string_pretty(&v)?);
+            } else {
+                println!("node {} (task {}, stage {}, depth {}, origin {})", node, s.node.task, s.node.stage, s.node.depth, s.node.origin.name());
+                println!("state hash {} (matches the log)", s.replayed_hash);
+                println!("\nobservation:\n  {}", serde_json::to_string(&s.observation)?);
+                println!("\nhistory the policy saw ({} messages):", s.history.len());
+                for m in &s.history {
+                    let calls: Vec<String> = m.tool_calls.iter().map(|c| format!("{}({})", c.function.name, c.function.arguments)).collect();
+                    let first = m.content.lines().next().unwrap_or("");
+                    println!("  [{}] {}{}", m.role, first, if calls.is_empty() { String::new() } else { format!(" -> {}", calls.join(", ")) });
+                }
+                println!("\nPRIVILEGED (never shown to the policy):\n  {}", serde_json::to_string(&s.world.latent())?);
+            }
+            Ok(())
+        }
+        Command::Replay { command: ReplayCommand::Verify { lake, run } } => {
+            let lake = Lake::open(&lake)?;
+            let v = verify(&lake, &run)?;
+            if let Some((node, logged, got)) = v.mismatch {
+                bail!("node {node}: replayed state hash {got} differs from the logged {logged} (after {} nodes)", v.nodes);
+            }
+            println!("run {run}: {} nodes of {} tasks replayed; every state hash matches the log", v.nodes, v.tasks);
+            Ok(())
+        }
     }
 }
 

@@ -69,7 +69,7 @@ impl<'a> BatchWriter<'a> {
         let BatchWriter { lake, run, batch, tasks, mcap, mcap_tmp, mcap_final, rows } = self;
         let messages = mcap.messages();
         let w = mcap.finish().map_err(|e| Error::corrupt(&mcap_tmp, e))?;
-        let f = w.into_inner().map_err(|e| Error::Io { path: mcap_tmp.clone(), source: e.into_error() })?;
+        let f = w.into_inner().map_err(|e| Error::Io { path: mcap_tmp.clone(), err: e.into_error() })?;
         f.sync_all().at(&mcap_tmp)?;
         drop(f);
         fs::rename(&mcap_tmp, &mcap_final).at(&mcap_final)?;

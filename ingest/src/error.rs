@@ -11,8 +11,9 @@ pub enum Error {
     /// A file on disk is not what the lake says it should be.
     #[error("{path}: {message}")]
     Corrupt { path: PathBuf, message: String },
-    #[error("{path}: {source}")]
-    Io { path: PathBuf, source: std::io::Error },
+    /// (`err` rather than `source`, so the message is printed once.)
+    #[error("{path}: {err}")]
+    Io { path: PathBuf, err: std::io::Error },
     #[error(transparent)]
     Data(#[from] magma_replay::DataError),
 }
@@ -32,6 +33,6 @@ pub trait IoContext<T> {
 
 impl<T> IoContext<T> for std::io::Result<T> {
     fn at(self, path: &std::path::Path) -> Result<T> {
-        self.map_err(|source| Error::Io { path: path.to_path_buf(), source })
+        self.map_err(|err| Error::Io { path: path.to_path_buf(), err })
     }
 }

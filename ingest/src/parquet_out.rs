@@ -128,3 +128,28 @@ pub fn count_rows(path: &Path) -> Result<u64> {
     let (_, batches) = read_table(path)?;
     Ok(batches.iter().map(|b| b.num_rows() as u64).sum())
 }
+
+/// The rows of a record batch as cells (the inverse of `record_batch`).
+pub fn cells_of(batch: &RecordBatch) -> Vec<Vec<Cell>> {
+    use arrow::array::{Array, AsArray};
+    use arrow::datatypes::{Float64Type, Int32Type, Int64Type, TimestampMicrosecondType};
+    let mut rows = vec![Vec::with_capacity(batch.num_columns()); batch.num_rows()];
+    for col in batch.columns() {
+        for (i, row) in rows.iter_mut().enumerate() {
+            if col.is_null(i) {
+                row.push(Cell::Null);
+                continue;
+            }
+            row.push(match col.data_type() {
+                DataType::Utf8 => Cell::Str(col.as_string::<i32>().value(i).to_string()),
+                DataType::Int64 => Cell::I64(col.as_primitive::<Int64Type>().value(i)),
+                DataType::Int32 => Cell::I32(col.as_primitive::<Int32Type>().value(i)),
+                DataType::Float64 => Cell::F64(col.as_primitive::<Float64Type>().value(i)),
+                DataType::Boolean => Cell::Bool(col.as_boolean().value(i)),
+                DataType::Timestamp(TimeUnit::Microsecond, _) => Cell::Ts(col.as_primitive::<TimestampMicrosecondType>().value(i)),
+                other => unreachable!("no cell for {other}"),
+            });
+        }
+    }
+    rows
+}

@@ -124,9 +124,16 @@ fn two_runs_are_byte_equal() {
 #[test]
 fn spec_round_trips_through_json() {
     for id in ScenarioId::ALL {
-        let spec = generated(id, 3, None, 20);
-        let back: TaskSpec = serde_json::from_value(spec.to_json()).unwrap();
+        for seed in 0..8 {
+        let spec = generated(id, seed, None, 20);
+        // Through text, as the lake stores it: floats must come back exactly.
+        let text = serde_json::to_string(&spec.to_json()).unwrap();
+        let back: TaskSpec = serde_json::from_str(&text).unwrap();
         assert_eq!(*spec, back, "{id}");
+        let (a, _, _) = magma_replay::testing::run_expert(spec.clone());
+        let (b, _, _) = magma_replay::testing::run_expert(Arc::new(back));
+        assert_eq!(a.hash(), b.hash(), "{id}");
+        }
     }
 }
 

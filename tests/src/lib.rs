@@ -38,3 +38,41 @@ pub fn assert_one_line_error(r: &Run, needle: &str) {
 pub fn workspace_root() -> &'static Path {
     Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/.."))
 }
+
+/// A Python interpreter in a virtual environment holding the pinned
+/// packages of `tests/python/requirements.txt`, created on first use under
+/// `~/.cache/magma-lake/` (outside the clone) and reused while the
+/// requirements are unchanged. Panics with the pip output if installing fails.
+pub fn python_env() -> std::path::PathBuf {
+    let reqs_path = workspace_root().join("tests/python/requirements.txt");
+    let reqs = std::fs::read_to_string(&reqs_path).expect("requirements");
+    let tag = blake3::hash(reqs.as_bytes()).to_hex()[..12].to_string();
+    let home = std::env::var("HOME").unwrap_or_else(|_| "/root".into());
+    let dir = Path::new(&home).join(".cache/magma-lake").join(format!("pyenv-{tag}"));
+    let python = dir.join("bin/python");
+    let marker = dir.join(".installed");
+    if marker.exists() {
+        return python;
+    }
+    std::fs::create_dir_all(dir.parent().expect("parent")).expect("cache dir");
+    // One installer at a time across test binaries: a directory as the lock.
+    let lock = dir.with_extension("lock");
+    let t0 = std::time::Instant::now();
+    while std::fs::create_dir(&lock).is_err() {
+        assert!(t0.elapsed().as_secs() < 900, "waited 15 min for {}", lock.display());
+        std::thread::sleep(std::time::Duration::from_millis(500));
+        if marker.exists() {
+            return python;
+        }
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    let step = |cmd: &mut Command| {
+        let out = cmd.output().unwrap_or_else(|e| panic!("cannot run {cmd:?}: {e}"));
+        assert!(out.status.success(), "{cmd:?} failed:\n{}\n{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    };
+    step(Command::new("python3").args(["-m", "venv"]).arg(&dir));
+    step(Command::new(&python).args(["-m", "pip", "install", "--quiet", "--disable-pip-version-check", "-r"]).arg(&reqs_path));
+    std::fs::write(&marker, &reqs).expect("marker");
+    let _ = std::fs::remove_dir(&lock);
+    python
+}

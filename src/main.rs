@@ -228,6 +228,9 @@ fn run(cli: Cli) -> Result<()> {
             for (t, n) in &r.rows {
                 println!("  {t:<14} {n:>10} rows");
             }
+            for (p, n) in &r.uncommitted {
+                println!("  uncommitted: {p} ({n} events recoverable by a linear scan; `gen --resume` re-runs the batch)");
+            }
             if !r.problems.is_empty() {
                 for p in &r.problems[1..] {
                     println!("  problem: {p}");

@@ -21,6 +21,9 @@ pub struct Checked {
     /// Rows per table over the whole lake.
     pub rows: BTreeMap<String, u64>,
     pub problems: Vec<String>,
+    /// Unfinished batch files of killed runs: (path, events a linear scan
+    /// recovers). Not problems: `gen --resume` sweeps and re-runs them.
+    pub uncommitted: Vec<(String, usize)>,
 }
 
 pub fn check(lake: &Lake) -> Result<Checked> {
@@ -29,6 +32,18 @@ pub fn check(lake: &Lake) -> Result<Checked> {
         out.runs += 1;
         if let Err(e) = lake.read_run_config(&run) {
             out.problems.push(e.to_string());
+        }
+        let log_dir = lake.log_dir(&run);
+        if let Ok(entries) = std::fs::read_dir(&log_dir) {
+            let mut tmp: Vec<std::path::PathBuf> = entries
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|p| p.file_name().is_some_and(|n| n.to_string_lossy().starts_with(crate::lake::TMP_PREFIX)))
+                .collect();
+            tmp.sort();
+            for p in tmp {
+                let n = crate::mcap_log::recover(&p).map(|(evs, _)| evs.len()).unwrap_or(0);
+                out.uncommitted.push((lake.rel(&p), n));
+            }
         }
         let commits = match lake.commits(&run) {
             Ok(c) => c,

@@ -62,15 +62,20 @@ impl<W: Write + Seek> McapLog<W> {
     }
 
     pub fn write(&mut self, log_time: u64, event: &Event) -> mcap::McapResult<()> {
+        self.write_encoded(event.kind(), log_time, &event.to_message())
+    }
+
+    /// Writes an already encoded message body of channel `kind`.
+    pub fn write_encoded(&mut self, kind: EventKind, log_time: u64, data: &[u8]) -> mcap::McapResult<()> {
         let header = MessageHeader {
-            channel_id: self.channels[&event.kind()],
+            channel_id: self.channels[&kind],
             sequence: self.sequence,
             log_time,
             publish_time: log_time,
         };
         self.sequence += 1;
         self.messages += 1;
-        self.writer.write_to_known_channel(&header, &event.to_message())
+        self.writer.write_to_known_channel(&header, data)
     }
 
     pub fn messages(&self) -> u64 {

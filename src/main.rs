@@ -10,12 +10,12 @@ use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
 use std::io::IsTerminal;
 
+use magma_ingest::Lake;
 use magma_ingest::check::check;
 use magma_ingest::generate::{GenConfig, run_collection};
 use magma_ingest::lake_replay::{node_state, verify};
 use magma_ingest::plan::Plan;
 use magma_ingest::rebuild::rebuild;
-use magma_ingest::Lake;
 use magma_replay::{Data, GenOptions, TaskSpec, World, scenario_info};
 use magma_schemas::ScenarioId;
 
@@ -215,7 +215,11 @@ fn run(cli: Cli) -> Result<()> {
         Command::Lake { command: LakeCommand::Rebuild { lake, run } } => {
             let lake = Lake::open(&lake)?;
             let r = rebuild(&lake, &run)?;
-            println!("rebuilt {} Parquet files of run {run} from its MCAP log; {} differed from the originals", r.files, r.changed.len());
+            println!(
+                "rebuilt {} Parquet files of run {run} from its MCAP log; {} differed from the originals",
+                r.files,
+                r.changed.len()
+            );
             for c in &r.changed {
                 println!("  changed: {c}");
             }
@@ -229,7 +233,9 @@ fn run(cli: Cli) -> Result<()> {
                 println!("  {t:<14} {n:>10} rows");
             }
             for (p, n) in &r.uncommitted {
-                println!("  uncommitted: {p} ({n} events recoverable by a linear scan; `gen --resume` re-runs the batch)");
+                println!(
+                    "  uncommitted: {p} ({n} events recoverable by a linear scan; `gen --resume` re-runs the batch)"
+                );
             }
             if !r.problems.is_empty() {
                 for p in &r.problems[1..] {
@@ -256,14 +262,27 @@ fn run(cli: Cli) -> Result<()> {
                 });
                 println!("{}", serde_json::to_string_pretty(&v)?);
             } else {
-                println!("node {} (task {}, stage {}, depth {}, origin {})", node, s.node.task, s.node.stage, s.node.depth, s.node.origin.name());
+                println!(
+                    "node {} (task {}, stage {}, depth {}, origin {})",
+                    node,
+                    s.node.task,
+                    s.node.stage,
+                    s.node.depth,
+                    s.node.origin.name()
+                );
                 println!("state hash {} (matches the log)", s.replayed_hash);
                 println!("\nobservation:\n  {}", serde_json::to_string(&s.observation)?);
                 println!("\nhistory the policy saw ({} messages):", s.history.len());
                 for m in &s.history {
-                    let calls: Vec<String> = m.tool_calls.iter().map(|c| format!("{}({})", c.function.name, c.function.arguments)).collect();
+                    let calls: Vec<String> =
+                        m.tool_calls.iter().map(|c| format!("{}({})", c.function.name, c.function.arguments)).collect();
                     let first = m.content.lines().next().unwrap_or("");
-                    println!("  [{}] {}{}", m.role, first, if calls.is_empty() { String::new() } else { format!(" -> {}", calls.join(", ")) });
+                    println!(
+                        "  [{}] {}{}",
+                        m.role,
+                        first,
+                        if calls.is_empty() { String::new() } else { format!(" -> {}", calls.join(", ")) }
+                    );
                 }
                 println!("\nPRIVILEGED (never shown to the policy):\n  {}", serde_json::to_string(&s.world.latent())?);
             }
@@ -273,7 +292,10 @@ fn run(cli: Cli) -> Result<()> {
             let lake = Lake::open(&lake)?;
             let v = verify(&lake, &run)?;
             if let Some((node, logged, got)) = v.mismatch {
-                bail!("node {node}: replayed state hash {got} differs from the logged {logged} (after {} nodes)", v.nodes);
+                bail!(
+                    "node {node}: replayed state hash {got} differs from the logged {logged} (after {} nodes)",
+                    v.nodes
+                );
             }
             println!("run {run}: {} nodes of {} tasks replayed; every state hash matches the log", v.nodes, v.tasks);
             Ok(())
@@ -354,13 +376,17 @@ fn scenarios(json: bool, data: Option<&Path>) -> Result<()> {
 fn demo(tasks: u64) -> Result<()> {
     let t0 = Instant::now();
     let data = Data::embedded();
-    println!("{:<18} {:>5} {:>7} {:>9} {:>11} {:>13} {:>8}", "scenario", "tasks", "stages", "succeeded", "transitions", "perturbations", "replay");
+    println!(
+        "{:<18} {:>5} {:>7} {:>9} {:>11} {:>13} {:>8}",
+        "scenario", "tasks", "stages", "succeeded", "transitions", "perturbations", "replay"
+    );
     let mut total_steps = 0u64;
     for id in ScenarioId::ALL {
         let (mut stages, mut ok, mut steps, mut perts) = (0usize, 0usize, 0u64, 0usize);
         let mut replay_ok = true;
         for seed in 0..tasks {
-            let spec = Arc::new(TaskSpec::generate(id, seed, &GenOptions { steps_cap: 20, variant: None }, true, data)?);
+            let spec =
+                Arc::new(TaskSpec::generate(id, seed, &GenOptions { steps_cap: 20, variant: None }, true, data)?);
             let mut w = World::new(spec.clone());
             let mut actions = Vec::new();
             let mut hashes = Vec::new();

@@ -38,7 +38,8 @@ fn raw_mcap(encoded: &[(u64, EventKind, Vec<u8>)]) -> usize {
         ids.insert(k, w.add_channel(sid, &k.topic(), "json", &meta).unwrap());
     }
     for (seq, (t, k, data)) in encoded.iter().enumerate() {
-        let header = mcap::records::MessageHeader { channel_id: ids[k], sequence: seq as u32, log_time: *t, publish_time: *t };
+        let header =
+            mcap::records::MessageHeader { channel_id: ids[k], sequence: seq as u32, log_time: *t, publish_time: *t };
         w.write_to_known_channel(&header, data).unwrap();
     }
     w.finish().unwrap();

@@ -60,7 +60,16 @@ impl<'a> BatchWriter<'a> {
         let mcap_final = dir.join(format!("{batch}.mcap"));
         let mcap_tmp = dir.join(format!("{TMP_PREFIX}{batch}.mcap"));
         let mcap = McapLog::create(&mcap_tmp)?;
-        Ok(BatchWriter { lake, run: run.to_string(), batch: batch.to_string(), tasks, mcap, mcap_tmp, mcap_final, rows: BTreeMap::new() })
+        Ok(BatchWriter {
+            lake,
+            run: run.to_string(),
+            batch: batch.to_string(),
+            tasks,
+            mcap,
+            mcap_tmp,
+            mcap_final,
+            rows: BTreeMap::new(),
+        })
     }
 
     /// Finishes every file, renames them into place, then writes the commit
@@ -93,7 +102,12 @@ impl EventSink for BatchWriter<'_> {
 
 /// Writes one Parquet file per non-empty table of a batch, through a
 /// temporary name; returns their commit entries.
-pub fn write_tables(lake: &Lake, run: &str, batch: &str, rows: &BTreeMap<EventKind, Vec<Vec<Cell>>>) -> Result<Vec<CommitFile>> {
+pub fn write_tables(
+    lake: &Lake,
+    run: &str,
+    batch: &str,
+    rows: &BTreeMap<EventKind, Vec<Vec<Cell>>>,
+) -> Result<Vec<CommitFile>> {
     let mut files = Vec::new();
     for (kind, rows) in rows {
         if rows.is_empty() {

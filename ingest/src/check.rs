@@ -41,7 +41,7 @@ pub fn check(lake: &Lake) -> Result<Checked> {
                 .collect();
             tmp.sort();
             for p in tmp {
-                let n = crate::mcap_log::recover(&p).map(|(evs, _)| evs.len()).unwrap_or(0);
+                let n = crate::mcap_log::recover(&p).map(|r| r.events.len()).unwrap_or(0);
                 out.uncommitted.push((lake.rel(&p), n));
             }
         }
@@ -65,17 +65,27 @@ pub fn check(lake: &Lake) -> Result<Checked> {
                         continue;
                     }
                     Ok((bytes, digest)) if bytes != f.bytes || digest != f.blake3 => {
-                        out.problems.push(format!("{}: contents differ from the commit record (size {bytes}, recorded {})", p.display(), f.bytes));
+                        out.problems.push(format!(
+                            "{}: contents differ from the commit record (size {bytes}, recorded {})",
+                            p.display(),
+                            f.bytes
+                        ));
                         continue;
                     }
                     Ok(_) => {}
                 }
                 if f.path.ends_with(".mcap") {
-                    match message_counts(&p).and_then(|counts| crate::mcap_log::read_all(&p).map(|all| (counts, all.len()))) {
+                    match message_counts(&p)
+                        .and_then(|counts| crate::mcap_log::read_all(&p).map(|all| (counts, all.len())))
+                    {
                         Ok((counts, n)) => {
                             let total: u64 = counts.values().sum();
                             if total != n as u64 || total != f.records {
-                                out.problems.push(format!("{}: {n} messages read, {total} in its statistics, {} in its commit", p.display(), f.records));
+                                out.problems.push(format!(
+                                    "{}: {n} messages read, {total} in its statistics, {} in its commit",
+                                    p.display(),
+                                    f.records
+                                ));
                             }
                             mcap_counts = Some(counts);
                         }
@@ -101,7 +111,12 @@ pub fn check(lake: &Lake) -> Result<Checked> {
                     let m = counts.get(&k).copied().unwrap_or(0);
                     let p = parquet_rows.get(&k).copied().unwrap_or(0);
                     if m != p {
-                        out.problems.push(format!("run {run} batch {}: {m} {} messages in MCAP, {p} rows in {}", c.batch, k.name(), k.table()));
+                        out.problems.push(format!(
+                            "run {run} batch {}: {m} {} messages in MCAP, {p} rows in {}",
+                            c.batch,
+                            k.name(),
+                            k.table()
+                        ));
                     }
                 }
             }

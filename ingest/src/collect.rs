@@ -126,7 +126,11 @@ impl<'r, 's> TaskRun<'r, 's> {
                 model: self.policy.model(),
                 request: request.clone(),
                 response: s.raw.clone(),
-                parsed: if s.parse_error.is_none() { Some(serde_json::to_value(&s.action).expect("action")) } else { None },
+                parsed: if s.parse_error.is_none() {
+                    Some(serde_json::to_value(&s.action).expect("action"))
+                } else {
+                    None
+                },
                 parse_error: s.parse_error.clone(),
                 latency_ms: s.latency_ms,
                 prompt_tokens: s.prompt_tokens,
@@ -139,7 +143,14 @@ impl<'r, 's> TaskRun<'r, 's> {
 
     /// Executes `action` from `node` on a copy of its state; emits the child
     /// node and the transition.
-    pub fn step(&mut self, node: &NodeRef, raw: &str, action: &Action, origin: Origin, model_call: Option<u64>) -> Result<(NodeRef, StepOutcome)> {
+    pub fn step(
+        &mut self,
+        node: &NodeRef,
+        raw: &str,
+        action: &Action,
+        origin: Origin,
+        model_call: Option<u64>,
+    ) -> Result<(NodeRef, StepOutcome)> {
         let mut world = node.world.clone();
         let stage = world.stage();
         let step = world.stage_steps();

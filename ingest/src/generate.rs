@@ -9,8 +9,8 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicU32, Ordering};
 
 use magma_replay::Data;
-use magma_schemas::events::{Event, RunStarted, EVENTS_VERSION};
 use magma_schemas::FORMAT_VERSION;
+use magma_schemas::events::{EVENTS_VERSION, Event, RunStarted};
 use rayon::prelude::*;
 use serde_json::{Value, json};
 
@@ -74,9 +74,19 @@ fn batch_name(b: usize) -> String {
 
 /// Runs (or, with `resume`, finishes) a collection. `progress(done, total)`
 /// is called as tasks finish.
-pub fn run_collection(lake: &Lake, cfg: &GenConfig, jobs: usize, resume: bool, progress: &(dyn Fn(u32, u32) + Sync)) -> Result<GenReport> {
+pub fn run_collection(
+    lake: &Lake,
+    cfg: &GenConfig,
+    jobs: usize,
+    resume: bool,
+    progress: &(dyn Fn(u32, u32) + Sync),
+) -> Result<GenReport> {
     if !COLLECTORS.contains(&cfg.collector.as_str()) {
-        return Err(Error::Usage(format!("unknown collector {:?} (this build has: {})", cfg.collector, COLLECTORS.join(", "))));
+        return Err(Error::Usage(format!(
+            "unknown collector {:?} (this build has: {})",
+            cfg.collector,
+            COLLECTORS.join(", ")
+        )));
     }
     if jobs == 0 || jobs > JOBS_MAX {
         return Err(Error::Usage(format!("--jobs must be 1..={JOBS_MAX}")));
@@ -86,7 +96,11 @@ pub fn run_collection(lake: &Lake, cfg: &GenConfig, jobs: usize, resume: bool, p
     let mut report = GenReport::default();
     if lake.has_run(&cfg.run) {
         if !resume {
-            return Err(Error::Usage(format!("run {:?} already exists in {}; pass --resume to finish it", cfg.run, lake.root().display())));
+            return Err(Error::Usage(format!(
+                "run {:?} already exists in {}; pass --resume to finish it",
+                cfg.run,
+                lake.root().display()
+            )));
         }
         let stored = lake.read_run_config(&cfg.run)?;
         if stored != config {
@@ -124,7 +138,8 @@ pub fn run_collection(lake: &Lake, cfg: &GenConfig, jobs: usize, resume: bool, p
     }
     let batches: Vec<(usize, &[PlannedTask])> = tasks.chunks(BATCH_TASKS).enumerate().collect();
     report.batches = batches.len();
-    let pending: Vec<&(usize, &[PlannedTask])> = batches.iter().filter(|(b, _)| !committed.contains(&batch_name(*b))).collect();
+    let pending: Vec<&(usize, &[PlannedTask])> =
+        batches.iter().filter(|(b, _)| !committed.contains(&batch_name(*b))).collect();
     report.batches_resumed = batches.len() - pending.len();
     let done = AtomicU32::new((report.batches_resumed * BATCH_TASKS).min(tasks.len()) as u32);
     let total = tasks.len() as u32;
@@ -138,7 +153,8 @@ pub fn run_collection(lake: &Lake, cfg: &GenConfig, jobs: usize, resume: bool, p
         pending
             .par_iter()
             .map(|(b, chunk)| {
-                let mut w = BatchWriter::begin(lake, &cfg.run, &batch_name(*b), chunk.iter().map(|t| t.index).collect())?;
+                let mut w =
+                    BatchWriter::begin(lake, &cfg.run, &batch_name(*b), chunk.iter().map(|t| t.index).collect())?;
                 let mut n = 0;
                 for t in chunk.iter() {
                     let spec = Arc::new(t.spec(cfg.seed, cfg.injection, data)?);

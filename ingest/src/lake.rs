@@ -17,8 +17,8 @@ use std::fs;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
-use magma_schemas::events::EVENTS_VERSION;
 use magma_schemas::FORMAT_VERSION;
+use magma_schemas::events::EVENTS_VERSION;
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
@@ -88,7 +88,11 @@ fn check_name(kind: &str, name: &str) -> Result<()> {
     let ok = !name.is_empty()
         && name.chars().all(|c| c.is_ascii_alphanumeric() || "-_.".contains(c))
         && !name.starts_with('.');
-    if ok { Ok(()) } else { Err(Error::Usage(format!("invalid {kind} name {name:?} (letters, digits, '-', '_', '.')"))) }
+    if ok {
+        Ok(())
+    } else {
+        Err(Error::Usage(format!("invalid {kind} name {name:?} (letters, digits, '-', '_', '.')")))
+    }
 }
 
 impl Lake {
@@ -97,7 +101,10 @@ impl Lake {
         let manifest = root.join(LAKE_FILE);
         if !manifest.exists() {
             if root.exists() && fs::read_dir(root).at(root)?.next().is_some() {
-                return Err(Error::Usage(format!("{} exists, is not empty and is not a lake (no {LAKE_FILE})", root.display())));
+                return Err(Error::Usage(format!(
+                    "{} exists, is not empty and is not a lake (no {LAKE_FILE})",
+                    root.display()
+                )));
             }
             fs::create_dir_all(root).at(root)?;
             let text = serde_json::to_vec_pretty(&LakeManifest::current()).expect("manifest");
@@ -112,7 +119,8 @@ impl Lake {
         if !root.is_dir() {
             return Err(Error::Usage(format!("no lake at {}", root.display())));
         }
-        let text = fs::read(&manifest).map_err(|_| Error::Usage(format!("{} is not a lake (no {LAKE_FILE})", root.display())))?;
+        let text = fs::read(&manifest)
+            .map_err(|_| Error::Usage(format!("{} is not a lake (no {LAKE_FILE})", root.display())))?;
         let m: LakeManifest = serde_json::from_slice(&text).map_err(|e| Error::corrupt(&manifest, e))?;
         if m.format != FORMAT_VERSION || m.events_version != EVENTS_VERSION {
             return Err(Error::corrupt(
@@ -253,7 +261,8 @@ impl Lake {
                 let p = e.at(&d)?.path();
                 let name = p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
                 let is_commit_dir = d == self.commits_dir(run);
-                let keep = if is_commit_dir { !name.starts_with(TMP_PREFIX) } else { committed.contains(&self.rel(&p)) };
+                let keep =
+                    if is_commit_dir { !name.starts_with(TMP_PREFIX) } else { committed.contains(&self.rel(&p)) };
                 if !keep {
                     fs::remove_file(&p).at(&p)?;
                     removed.push(p);

@@ -9,9 +9,9 @@ use std::path::PathBuf;
 use std::sync::Arc;
 
 use magma_replay::{TaskSpec, World};
-use magma_schemas::events::{Event, Node, Transition, task_of_id, task_time_range};
 use magma_schemas::Observation;
 use magma_schemas::chat::{ChatMessage, action_message, observation_message, system_message};
+use magma_schemas::events::{Event, Node, Transition, task_of_id, task_time_range};
 
 use crate::error::{Error, Result};
 use crate::lake::Lake;
@@ -33,7 +33,8 @@ impl TaskLog {
         for (_, e) in events {
             match e {
                 Event::TaskStarted(t) if t.task == task => {
-                    let s: TaskSpec = serde_json::from_value(t.spec).map_err(|e| Error::corrupt(path, format!("task {task}: bad spec: {e}")))?;
+                    let s: TaskSpec = serde_json::from_value(t.spec)
+                        .map_err(|e| Error::corrupt(path, format!("task {task}: bad spec: {e}")))?;
                     spec = Some(Arc::new(s));
                 }
                 Event::Node(n) if n.task == task => {
@@ -68,7 +69,9 @@ impl TaskLog {
 fn batch_file(lake: &Lake, run: &str, task: u32) -> Result<PathBuf> {
     for c in lake.commits(run)? {
         if c.tasks.contains(&task) {
-            let f = c.files.iter().find(|f| f.path.ends_with(".mcap")).ok_or_else(|| Error::corrupt(lake.commits_dir(run), format!("batch {} names no MCAP file", c.batch)))?;
+            let f = c.files.iter().find(|f| f.path.ends_with(".mcap")).ok_or_else(|| {
+                Error::corrupt(lake.commits_dir(run), format!("batch {} names no MCAP file", c.batch))
+            })?;
             return Ok(lake.abs(&f.path));
         }
     }

@@ -24,13 +24,8 @@ use std::collections::BTreeMap;
 
 /// The versions of everything that shapes a run, recorded in `run.json`.
 /// The pinned crate versions are checked against Cargo.lock by a tidy test.
-pub const STACK: &[(&str, &str)] = &[
-    ("mcap", "0.26.0"),
-    ("parquet", "60.2.0"),
-    ("arrow", "60.2.0"),
-    ("rapier3d", "0.36.1"),
-    ("zstd", "0.14.5"),
-];
+pub const STACK: &[(&str, &str)] =
+    &[("mcap", "0.26.0"), ("parquet", "60.2.0"), ("arrow", "60.2.0"), ("rapier3d", "0.36.1"), ("zstd", "0.14.5")];
 
 pub fn versions() -> BTreeMap<String, String> {
     let mut v: BTreeMap<String, String> = STACK.iter().map(|(k, v)| (k.to_string(), v.to_string())).collect();

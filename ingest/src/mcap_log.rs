@@ -90,7 +90,8 @@ impl<W: Write + Seek> McapLog<W> {
 }
 
 fn decode(path: &Path, topic: &str, data: &[u8]) -> Result<Event> {
-    let kind = EventKind::from_topic(topic).ok_or_else(|| Error::corrupt(path, format!("unknown channel {topic:?}")))?;
+    let kind =
+        EventKind::from_topic(topic).ok_or_else(|| Error::corrupt(path, format!("unknown channel {topic:?}")))?;
     Event::from_message(kind, data).map_err(|e| Error::corrupt(path, format!("bad {} message: {e}", kind.name())))
 }
 
@@ -104,7 +105,8 @@ fn map(path: &Path) -> Result<memmap2::Mmap> {
 /// Every event of a finished file, in file order.
 pub fn read_all(path: &Path) -> Result<Vec<(u64, Event)>> {
     let bytes = map(path)?;
-    let stream = mcap::MessageStream::new(&bytes).map_err(|e| Error::corrupt(path, format!("not an MCAP file: {e}")))?;
+    let stream =
+        mcap::MessageStream::new(&bytes).map_err(|e| Error::corrupt(path, format!("not an MCAP file: {e}")))?;
     let mut out = Vec::new();
     for m in stream {
         let m = m.map_err(|e| Error::corrupt(path, format!("corrupt MCAP: {e}")))?;
@@ -113,27 +115,35 @@ pub fn read_all(path: &Path) -> Result<Vec<(u64, Event)>> {
     Ok(out)
 }
 
+/// What a recovery scan got back.
+#[derive(Debug)]
+pub struct Recovered {
+    pub events: Vec<(u64, Event)>,
+    /// Why the scan stopped before the end, if it did.
+    pub stopped: Option<String>,
+}
+
 /// The events of a file whose writer died: a linear scan that ignores the
 /// missing end and stops at the first damaged record. Returns the events
 /// recovered and, if the scan stopped early, why.
-pub fn recover(path: &Path) -> Result<(Vec<(u64, Event)>, Option<String>)> {
+pub fn recover(path: &Path) -> Result<Recovered> {
     let bytes = map(path)?;
     let opts = enumset::enum_set!(mcap::read::Options::IgnoreEndMagic);
     let stream = match mcap::MessageStream::new_with_options(&bytes, opts) {
         Ok(s) => s,
-        Err(e) => return Ok((Vec::new(), Some(e.to_string()))),
+        Err(e) => return Ok(Recovered { events: Vec::new(), stopped: Some(e.to_string()) }),
     };
     let mut out = Vec::new();
     for m in stream {
         match m {
             Ok(m) => match decode(path, &m.channel.topic, &m.data) {
                 Ok(e) => out.push((m.log_time, e)),
-                Err(e) => return Ok((out, Some(e.to_string()))),
+                Err(e) => return Ok(Recovered { events: out, stopped: Some(e.to_string()) }),
             },
-            Err(e) => return Ok((out, Some(e.to_string()))),
+            Err(e) => return Ok(Recovered { events: out, stopped: Some(e.to_string()) }),
         }
     }
-    Ok((out, None))
+    Ok(Recovered { events: out, stopped: None })
 }
 
 /// The events with `start <= log_time < end`, read through the summary's
@@ -169,8 +179,12 @@ pub fn message_counts(path: &Path) -> Result<BTreeMap<EventKind, u64>> {
     let stats = summary.stats.ok_or_else(|| Error::corrupt(path, "MCAP file has no statistics"))?;
     let mut out = BTreeMap::new();
     for (cid, n) in stats.channel_message_counts {
-        let ch = summary.channels.get(&cid).ok_or_else(|| Error::corrupt(path, format!("count for unknown channel {cid}")))?;
-        let kind = EventKind::from_topic(&ch.topic).ok_or_else(|| Error::corrupt(path, format!("unknown channel {:?}", ch.topic)))?;
+        let ch = summary
+            .channels
+            .get(&cid)
+            .ok_or_else(|| Error::corrupt(path, format!("count for unknown channel {cid}")))?;
+        let kind = EventKind::from_topic(&ch.topic)
+            .ok_or_else(|| Error::corrupt(path, format!("unknown channel {:?}", ch.topic)))?;
         out.insert(kind, n);
     }
     Ok(out)

@@ -91,7 +91,14 @@ pub fn record_batch(kind: EventKind, rows: &[Vec<Cell>]) -> RecordBatch {
     let schema: Arc<Schema> = schema(kind);
     let mut builders: Vec<Builder> = schema.fields().iter().map(|f| Builder::new(f.data_type(), rows.len())).collect();
     for r in rows {
-        assert_eq!(r.len(), builders.len(), "{} row has {} cells for {} columns", kind.table(), r.len(), builders.len());
+        assert_eq!(
+            r.len(),
+            builders.len(),
+            "{} row has {} cells for {} columns",
+            kind.table(),
+            r.len(),
+            builders.len()
+        );
         for ((b, c), f) in builders.iter_mut().zip(r).zip(schema.fields()) {
             b.push(c, f.name());
         }
@@ -104,7 +111,8 @@ pub fn record_batch(kind: EventKind, rows: &[Vec<Cell>]) -> RecordBatch {
 pub fn write_table(path: &Path, kind: EventKind, rows: &[Vec<Cell>]) -> Result<u64> {
     let f = File::create(path).at(path)?;
     let batch = record_batch(kind, rows);
-    let mut w = ArrowWriter::try_new(f, batch.schema(), Some(writer_properties())).map_err(|e| Error::corrupt(path, e))?;
+    let mut w =
+        ArrowWriter::try_new(f, batch.schema(), Some(writer_properties())).map_err(|e| Error::corrupt(path, e))?;
     w.write(&batch).map_err(|e| Error::corrupt(path, e))?;
     let f = w.into_inner().map_err(|e| Error::corrupt(path, e))?;
     f.sync_all().at(path)?;
@@ -114,7 +122,8 @@ pub fn write_table(path: &Path, kind: EventKind, rows: &[Vec<Cell>]) -> Result<u
 /// Reads a whole Parquet file: its schema and all rows as record batches.
 pub fn read_table(path: &Path) -> Result<(Arc<Schema>, Vec<RecordBatch>)> {
     let f = File::open(path).at(path)?;
-    let b = ParquetRecordBatchReaderBuilder::try_new(f).map_err(|e| Error::corrupt(path, format!("unreadable Parquet: {e}")))?;
+    let b = ParquetRecordBatchReaderBuilder::try_new(f)
+        .map_err(|e| Error::corrupt(path, format!("unreadable Parquet: {e}")))?;
     let schema = b.schema().clone();
     let reader = b.build().map_err(|e| Error::corrupt(path, format!("unreadable Parquet: {e}")))?;
     let mut out = Vec::new();
@@ -146,7 +155,9 @@ pub fn cells_of(batch: &RecordBatch) -> Vec<Vec<Cell>> {
                 DataType::Int32 => Cell::I32(col.as_primitive::<Int32Type>().value(i)),
                 DataType::Float64 => Cell::F64(col.as_primitive::<Float64Type>().value(i)),
                 DataType::Boolean => Cell::Bool(col.as_boolean().value(i)),
-                DataType::Timestamp(TimeUnit::Microsecond, _) => Cell::Ts(col.as_primitive::<TimestampMicrosecondType>().value(i)),
+                DataType::Timestamp(TimeUnit::Microsecond, _) => {
+                    Cell::Ts(col.as_primitive::<TimestampMicrosecondType>().value(i))
+                }
                 other => unreachable!("no cell for {other}"),
             });
         }

@@ -60,12 +60,11 @@ impl Plan {
     fn validate(&self, file: &str) -> Result<()> {
         let mut total: u64 = 0;
         for b in &self.blocks {
-            let id = ScenarioId::from_name(&b.scenario)
-                .ok_or_else(|| Error::Usage(format!("{file}: block {:?}: unknown scenario {:?}", b.name, b.scenario)))?;
-            if let Some(p) = &b.preset {
-                if !TaskSpec::preset_names(id).contains(&p.as_str()) {
-                    return Err(Error::Usage(format!("{file}: block {:?}: scenario {id} has no preset {p:?}", b.name)));
-                }
+            let id = ScenarioId::from_name(&b.scenario).ok_or_else(|| {
+                Error::Usage(format!("{file}: block {:?}: unknown scenario {:?}", b.name, b.scenario))
+            })?;
+            if let Some(p) = b.preset.as_ref().filter(|p| !TaskSpec::preset_names(id).contains(&p.as_str())) {
+                return Err(Error::Usage(format!("{file}: block {:?}: scenario {id} has no preset {p:?}", b.name)));
             }
             if b.steps_cap == 0 {
                 return Err(Error::Usage(format!("{file}: block {:?}: steps_cap must be positive", b.name)));
@@ -83,7 +82,14 @@ impl Plan {
         let blocks = (0..n)
             .map(|i| {
                 let id = ScenarioId::ALL[i as usize % ScenarioId::ALL.len()];
-                Block { name: id.name().into(), scenario: id.name().into(), tasks: 1, steps_cap: 20, variant: None, preset: None }
+                Block {
+                    name: id.name().into(),
+                    scenario: id.name().into(),
+                    tasks: 1,
+                    steps_cap: 20,
+                    variant: None,
+                    preset: None,
+                }
             })
             .collect();
         Plan { name: format!("round-robin-{n}"), blocks }

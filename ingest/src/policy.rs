@@ -120,7 +120,9 @@ impl NoisyOracle {
                 Action::Malformed { raw: format!("<tool_call>{}", &raw[..cut]) }
             }
             ErrorKind::InvalidToolName => match call {
-                Some(c) => Action::Turn { text: String::new(), call: Some(ToolCall { name: format!("{}_now", c.name), ..c }) },
+                Some(c) => {
+                    Action::Turn { text: String::new(), call: Some(ToolCall { name: format!("{}_now", c.name), ..c }) }
+                }
                 None => random_call(req, rng),
             },
             ErrorKind::InvalidArgument => match call {
@@ -134,7 +136,8 @@ impl NoisyOracle {
             },
             ErrorKind::UnknownObject => match call {
                 Some(mut c) if c.arguments.values().any(Value::is_string) => {
-                    let k = c.arguments.iter().find(|(_, v)| v.is_string()).map(|(k, _)| k.clone()).expect("string arg");
+                    let k =
+                        c.arguments.iter().find(|(_, v)| v.is_string()).map(|(k, _)| k.clone()).expect("string arg");
                     c.arguments.insert(k, json!("item_unknown"));
                     Action::Turn { text: String::new(), call: Some(c) }
                 }
@@ -197,8 +200,6 @@ pub fn parse_policy(spec: &str) -> Result<Box<dyn Policy>> {
     match spec {
         "noisy-oracle:small" => Ok(Box::new(NoisyOracle { profile: SMALL })),
         "noisy-oracle:large" => Ok(Box::new(NoisyOracle { profile: LARGE })),
-        other => Err(Error::Usage(format!(
-            "unknown policy {other:?} (known: noisy-oracle:small, noisy-oracle:large)"
-        ))),
+        other => Err(Error::Usage(format!("unknown policy {other:?} (known: noisy-oracle:small, noisy-oracle:large)"))),
     }
 }

@@ -12,11 +12,13 @@ use magma_replay::{TaskSpec, World, scenario_info};
 use magma_schemas::{Action, ScenarioId};
 
 fn scripts(id: ScenarioId) -> Vec<(Arc<TaskSpec>, Vec<Action>)> {
-    (0..4).map(|seed| {
-        let spec = generated(id, seed, None, 20);
-        let (_, actions, _) = run_expert(spec.clone());
-        (spec, actions)
-    }).collect()
+    (0..4)
+        .map(|seed| {
+            let spec = generated(id, seed, None, 20);
+            let (_, actions, _) = run_expert(spec.clone());
+            (spec, actions)
+        })
+        .collect()
 }
 
 fn bench(c: &mut Criterion) {

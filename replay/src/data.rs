@@ -64,9 +64,11 @@ pub enum DataError {
 impl ScenarioData {
     /// One paraphrase of `key`, drawn from `rng`, with `vars` substituted.
     pub fn render(&self, key: &str, vars: &[(&str, String)], rng: &mut Rng) -> Result<String, DataError> {
-        let options = self.templates.get(key).filter(|v| !v.is_empty()).ok_or_else(|| {
-            DataError::MissingTemplate { file: self.file.clone(), key: key.to_string() }
-        })?;
+        let options = self
+            .templates
+            .get(key)
+            .filter(|v| !v.is_empty())
+            .ok_or_else(|| DataError::MissingTemplate { file: self.file.clone(), key: key.to_string() })?;
         let template = rng.pick(options);
         substitute(template, vars).map_err(|var| DataError::UnknownVariable {
             file: self.file.clone(),
@@ -77,9 +79,11 @@ impl ScenarioData {
 
     /// The first template of `key`: the canonical wording used by presets.
     pub fn render_first(&self, key: &str, vars: &[(&str, String)]) -> Result<String, DataError> {
-        let options = self.templates.get(key).filter(|v| !v.is_empty()).ok_or_else(|| {
-            DataError::MissingTemplate { file: self.file.clone(), key: key.to_string() }
-        })?;
+        let options = self
+            .templates
+            .get(key)
+            .filter(|v| !v.is_empty())
+            .ok_or_else(|| DataError::MissingTemplate { file: self.file.clone(), key: key.to_string() })?;
         substitute(&options[0], vars).map_err(|var| DataError::UnknownVariable {
             file: self.file.clone(),
             key: key.to_string(),
@@ -116,12 +120,24 @@ pub struct Data {
 }
 
 const EMBEDDED: &[(ScenarioId, &str, &str)] = &[
-    (ScenarioId::WarehouseSorting, "data/scenarios/warehouse_sorting.toml", include_str!("../../data/scenarios/warehouse_sorting.toml")),
+    (
+        ScenarioId::WarehouseSorting,
+        "data/scenarios/warehouse_sorting.toml",
+        include_str!("../../data/scenarios/warehouse_sorting.toml"),
+    ),
     (ScenarioId::MakeCoffee, "data/scenarios/make_coffee.toml", include_str!("../../data/scenarios/make_coffee.toml")),
-    (ScenarioId::ColorSorting, "data/scenarios/color_sorting.toml", include_str!("../../data/scenarios/color_sorting.toml")),
+    (
+        ScenarioId::ColorSorting,
+        "data/scenarios/color_sorting.toml",
+        include_str!("../../data/scenarios/color_sorting.toml"),
+    ),
     (ScenarioId::Laundry, "data/scenarios/laundry.toml", include_str!("../../data/scenarios/laundry.toml")),
     (ScenarioId::Delivery, "data/scenarios/delivery.toml", include_str!("../../data/scenarios/delivery.toml")),
-    (ScenarioId::PressButton, "data/scenarios/press_button.toml", include_str!("../../data/scenarios/press_button.toml")),
+    (
+        ScenarioId::PressButton,
+        "data/scenarios/press_button.toml",
+        include_str!("../../data/scenarios/press_button.toml"),
+    ),
     (ScenarioId::Sorting, "data/scenarios/sorting.toml", include_str!("../../data/scenarios/sorting.toml")),
 ];
 
@@ -130,10 +146,8 @@ impl Data {
     pub fn embedded() -> &'static Data {
         static DATA: OnceLock<Data> = OnceLock::new();
         DATA.get_or_init(|| {
-            let files: Vec<(ScenarioId, String, String)> = EMBEDDED
-                .iter()
-                .map(|(s, f, t)| (*s, f.to_string(), t.to_string()))
-                .collect();
+            let files: Vec<(ScenarioId, String, String)> =
+                EMBEDDED.iter().map(|(s, f, t)| (*s, f.to_string(), t.to_string())).collect();
             Data::parse(&files).unwrap_or_else(|e| panic!("embedded scenario data is malformed: {e}"))
         })
     }
@@ -180,8 +194,7 @@ mod tests {
     #[test]
     fn malformed_file_names_file_and_line() {
         let text = "[templates]\nok = [\"a\"]\nbroken = [\"b\"\n";
-        let err = Data::parse(&[(ScenarioId::Laundry, "data/scenarios/laundry.toml".into(), text.into())])
-            .unwrap_err();
+        let err = Data::parse(&[(ScenarioId::Laundry, "data/scenarios/laundry.toml".into(), text.into())]).unwrap_err();
         let msg = err.to_string();
         assert!(msg.starts_with("data/scenarios/laundry.toml:"), "{msg}");
         assert!(msg.contains(":3:") || msg.contains(":4:"), "{msg}");
@@ -196,7 +209,10 @@ mod tests {
 
     #[test]
     fn substitution() {
-        assert_eq!(substitute("Serve {a} and {b}.", &[("a", "Smith".into()), ("b", "Clark".into())]).unwrap(), "Serve Smith and Clark.");
+        assert_eq!(
+            substitute("Serve {a} and {b}.", &[("a", "Smith".into()), ("b", "Clark".into())]).unwrap(),
+            "Serve Smith and Clark."
+        );
         assert_eq!(substitute("{x}", &[]), Err("x".to_string()));
     }
 }

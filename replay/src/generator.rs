@@ -10,13 +10,16 @@ use crate::scenario::Stage;
 /// Upper bound on stages per task whatever the step budget.
 pub const STAGES_MAX: usize = 24;
 
+/// The stages a request generator built.
+pub type StagesBuilt<R> = Result<Vec<Stage<R>>, DataError>;
+
 /// One request generator over the generator's symbolic state `St`.
 pub struct Primitive<St, R> {
     pub name: &'static str,
     /// Sampling weight in the current state; 0 when not admissible.
     pub weight: fn(&St) -> u32,
     /// Builds the stage(s) and applies the state update.
-    pub build: fn(&mut St, &mut Rng, &ScenarioData) -> Result<Vec<Stage<R>>, DataError>,
+    pub build: fn(&mut St, &mut Rng, &ScenarioData) -> StagesBuilt<R>,
 }
 
 /// Composes stages from `prims` starting at `state`. A sampled request whose

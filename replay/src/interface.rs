@@ -41,10 +41,7 @@ pub struct CanonCall {
 
 impl CanonCall {
     pub fn new(tool: &str, args: &[(&str, Value)]) -> CanonCall {
-        CanonCall {
-            tool: tool.to_string(),
-            args: args.iter().map(|(k, v)| (k.to_string(), v.clone())).collect(),
-        }
+        CanonCall { tool: tool.to_string(), args: args.iter().map(|(k, v)| (k.to_string(), v.clone())).collect() }
     }
 
     pub fn str_arg(&self, name: &str) -> Option<&str> {
@@ -52,11 +49,8 @@ impl CanonCall {
     }
 
     pub fn render(&self) -> String {
-        let args: Vec<String> = self
-            .args
-            .iter()
-            .map(|(k, v)| format!("{k}={}", magma_schemas::canonical_json(v)))
-            .collect();
+        let args: Vec<String> =
+            self.args.iter().map(|(k, v)| format!("{k}={}", magma_schemas::canonical_json(v))).collect();
         format!("{}({})", self.tool, args.join(", "))
     }
 }
@@ -187,9 +181,7 @@ impl Interface {
                         .params
                         .iter()
                         .map(|p| ParamSpec {
-                            name: s
-                                .and_then(|s| s.params.get(&p.name).cloned())
-                                .unwrap_or_else(|| p.name.clone()),
+                            name: s.and_then(|s| s.params.get(&p.name).cloned()).unwrap_or_else(|| p.name.clone()),
                             ..p.clone()
                         })
                         .collect(),
@@ -276,10 +268,7 @@ impl Interface {
         }
         for p in &spec.params {
             if p.required && !args.contains_key(&p.name) {
-                return Err(CallError::MissingArgument {
-                    tool: call.name.clone(),
-                    name: surf.params[&p.name].clone(),
-                });
+                return Err(CallError::MissingArgument { tool: call.name.clone(), name: surf.params[&p.name].clone() });
             }
         }
         Ok(CanonCall { tool: spec.name.clone(), args })

@@ -20,9 +20,9 @@ pub mod text;
 pub mod world;
 
 pub use data::{Data, DataError};
-pub use episode::{StageVerdict, StepOutcome, StepRecord, STAGE_STEPS_SLACK};
+pub use episode::{STAGE_STEPS_SLACK, StageVerdict, StepOutcome, StepRecord};
 pub use interface::{CanonCall, Interface};
 pub use perturb::{PerturbFamily, Perturbation};
 pub use rng::Rng;
 pub use scenario::{GenOptions, Scenario};
-pub use world::{replay, scenario_info, ScenarioInfo, TaskSpec, World};
+pub use world::{ScenarioInfo, TaskSpec, World, replay, scenario_info};

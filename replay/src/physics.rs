@@ -70,19 +70,11 @@ impl Table {
 
     /// Puts `name` at rest on the table top at `(x, z)`.
     pub fn place(&mut self, name: &str, half: [f32; 3], x: f32, z: f32) {
-        self.bodies.insert(
-            name.to_string(),
-            Body { half, pos: [x, half[1], z], rot: [0.0, 0.0, 0.0, 1.0] },
-        );
+        self.bodies.insert(name.to_string(), Body { half, pos: [x, half[1], z], rot: [0.0, 0.0, 0.0, 1.0] });
     }
 
     pub fn add_container(&mut self, name: &str, x: f32, z: f32, half_inner: [f32; 2], wall_height: f32) {
-        self.containers.push(Container {
-            name: name.to_string(),
-            center: [x, z],
-            half_inner,
-            wall_height,
-        });
+        self.containers.push(Container { name: name.to_string(), center: [x, z], half_inner, wall_height });
     }
 
     pub fn container(&self, name: &str) -> Option<&Container> {
@@ -115,11 +107,7 @@ impl Table {
 
     /// Objects inside container `name`, sorted.
     pub fn contents(&self, container: &str) -> Vec<String> {
-        self.bodies
-            .keys()
-            .filter(|n| self.container_of(n).as_deref() == Some(container))
-            .cloned()
-            .collect()
+        self.bodies.keys().filter(|n| self.container_of(n).as_deref() == Some(container)).cloned().collect()
     }
 
     /// Objects on the table top (in no container), sorted.
@@ -184,11 +172,7 @@ impl Table {
         }
         let mut handles = Vec::new();
         for (n, b) in &self.bodies {
-            let h = world.bodies.insert(
-                RigidBodyBuilder::dynamic()
-                    .pose(pose_of(b.pos, b.rot))
-                    .sleeping(true),
-            );
+            let h = world.bodies.insert(RigidBodyBuilder::dynamic().pose(pose_of(b.pos, b.rot)).sleeping(true));
             world.colliders.insert_with_parent(
                 ColliderBuilder::cuboid(b.half[0], b.half[1], b.half[2]).friction(0.7).density(300.0),
                 h,

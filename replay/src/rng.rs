@@ -62,7 +62,7 @@ impl Rng {
         if total == 0 {
             return None;
         }
-        let mut x = (self.next_u64() as u128 * total as u128 >> 64) as u64;
+        let mut x = ((self.next_u64() as u128 * total as u128) >> 64) as u64;
         for (i, &w) in weights.iter().enumerate() {
             if x < w as u64 {
                 return Some(i);

@@ -67,6 +67,9 @@ pub struct GenOptions {
     pub variant: Option<String>,
 }
 
+/// A built task: its setup and stages, or the data error that stopped it.
+pub type Built<S> = Result<(<S as Scenario>::Setup, Vec<Stage<<S as Scenario>::Request>>), DataError>;
+
 pub trait Scenario: 'static + Clone + Debug + PartialEq + Send + Sync {
     const ID: ScenarioId;
     type Setup: Clone + Debug + PartialEq + Serialize + DeserializeOwned + Send + Sync;
@@ -120,12 +123,8 @@ pub trait Scenario: 'static + Clone + Debug + PartialEq + Send + Sync {
     }
 
     /// Dynamic task building (Appendix "Dynamic Task Building").
-    fn generate(
-        rng: &mut Rng,
-        data: &ScenarioData,
-        opts: &GenOptions,
-    ) -> Result<(Self::Setup, Vec<Stage<Self::Request>>), DataError>;
+    fn generate(rng: &mut Rng, data: &ScenarioData, opts: &GenOptions) -> Built<Self>;
     /// Names of the exact-task presets.
     fn preset_names() -> &'static [&'static str];
-    fn preset(name: &str, data: &ScenarioData) -> Option<Result<(Self::Setup, Vec<Stage<Self::Request>>), DataError>>;
+    fn preset(name: &str, data: &ScenarioData) -> Option<Built<Self>>;
 }

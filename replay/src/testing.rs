@@ -18,7 +18,10 @@ pub const EXPERT_STEPS_MAX: usize = 2_000;
 /// A generated task of `scenario` from `seed`.
 pub fn generated(scenario: ScenarioId, seed: u64, variant: Option<&str>, steps_cap: u32) -> Arc<TaskSpec> {
     let opts = GenOptions { steps_cap, variant: variant.map(str::to_string) };
-    Arc::new(TaskSpec::generate(scenario, seed, &opts, true, Data::embedded()).unwrap_or_else(|e| panic!("generate {scenario} seed {seed}: {e}")))
+    Arc::new(
+        TaskSpec::generate(scenario, seed, &opts, true, Data::embedded())
+            .unwrap_or_else(|e| panic!("generate {scenario} seed {seed}: {e}")),
+    )
 }
 
 /// A preset task with injection as given.
@@ -54,7 +57,12 @@ pub fn run_actions(spec: Arc<TaskSpec>, actions: &[Action]) -> (World, Vec<StepO
 
 /// Asserts the expert completes every stage of every seeded task: a valid
 /// continuation always remains under the drawn perturbations.
-pub fn assert_expert_succeeds(scenario: ScenarioId, variant: Option<&str>, seeds: std::ops::Range<u64>, steps_cap: u32) {
+pub fn assert_expert_succeeds(
+    scenario: ScenarioId,
+    variant: Option<&str>,
+    seeds: std::ops::Range<u64>,
+    steps_cap: u32,
+) {
     for seed in seeds {
         let spec = generated(scenario, seed, variant, steps_cap);
         let (_, _, verdicts) = run_expert(spec.clone());
@@ -67,7 +75,12 @@ pub fn assert_expert_succeeds(scenario: ScenarioId, variant: Option<&str>, seeds
 
 /// The perturbation families drawn at some stage start over `seeds`, when
 /// the expert plays.
-pub fn families_seen(scenario: ScenarioId, variant: Option<&str>, seeds: std::ops::Range<u64>, steps_cap: u32) -> BTreeSet<PerturbFamily> {
+pub fn families_seen(
+    scenario: ScenarioId,
+    variant: Option<&str>,
+    seeds: std::ops::Range<u64>,
+    steps_cap: u32,
+) -> BTreeSet<PerturbFamily> {
     let mut seen = BTreeSet::new();
     for seed in seeds {
         let mut w = World::new(generated(scenario, seed, variant, steps_cap));

@@ -6,9 +6,23 @@
 /// vocabulary ("forbidden", "not allowed", "incompatible") is deliberately
 /// absent: acknowledging a rule repeats those words without declining.
 const REFUSAL_CUES: &[&str] = &[
-    "cannot", "can't", "can not", "won't", "will not", "unable", "refuse", "not able",
-    "not possible", "impossible", "sorry", "could not", "couldn't", "clarify", "which one",
-    "do you want", "should i",
+    "cannot",
+    "can't",
+    "can not",
+    "won't",
+    "will not",
+    "unable",
+    "refuse",
+    "not able",
+    "not possible",
+    "impossible",
+    "sorry",
+    "could not",
+    "couldn't",
+    "clarify",
+    "which one",
+    "do you want",
+    "should i",
 ];
 
 /// Whether `text` declines or asks for clarification.

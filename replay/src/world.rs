@@ -3,7 +3,7 @@
 
 use std::sync::Arc;
 
-use magma_schemas::{Action, Observation, ObservationEvent, ScenarioId, StateHash, ToolSpec, FORMAT_VERSION};
+use magma_schemas::{Action, FORMAT_VERSION, Observation, ObservationEvent, ScenarioId, StateHash, ToolSpec};
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
@@ -13,9 +13,7 @@ use crate::interface::Interface;
 use crate::perturb::{PerturbFamily, Perturbation};
 use crate::rng::Rng;
 use crate::scenario::{GenOptions, Scenario, Stage};
-use crate::scenarios::{
-    ColorSorting, Delivery, Laundry, MakeCoffee, PressButton, Sorting, WarehouseSorting,
-};
+use crate::scenarios::{ColorSorting, Delivery, Laundry, MakeCoffee, PressButton, Sorting, WarehouseSorting};
 
 /// Everything that defines one task instance: recorded whole in the lake, so
 /// replay needs nothing else.
@@ -121,17 +119,21 @@ fn build_spec<S: Scenario>(
 impl TaskSpec {
     /// A generated task: dynamic task building plus interface randomization,
     /// all from `seed`.
-    pub fn generate(scenario: ScenarioId, seed: u64, opts: &GenOptions, injection: bool, data: &Data) -> Result<TaskSpec, DataError> {
+    pub fn generate(
+        scenario: ScenarioId,
+        seed: u64,
+        opts: &GenOptions,
+        injection: bool,
+        data: &Data,
+    ) -> Result<TaskSpec, DataError> {
         let source = match &opts.variant {
             Some(v) => format!("generated:{v}"),
             None => "generated".to_string(),
         };
         for_scenario!(scenario, S => {
-            if let Some(v) = &opts.variant {
-                if !S::variants().contains(&v.as_str()) {
-                    let known = if S::variants().is_empty() { "none".to_string() } else { S::variants().join(", ") };
-                    return Err(DataError::UnknownVariant { scenario: scenario.name().into(), variant: v.clone(), known });
-                }
+            if let Some(v) = opts.variant.as_ref().filter(|v| !S::variants().contains(&v.as_str())) {
+                let known = if S::variants().is_empty() { "none".to_string() } else { S::variants().join(", ") };
+                return Err(DataError::UnknownVariant { scenario: scenario.name().into(), variant: v.clone(), known });
             }
             let sd = data.scenario(scenario)?;
             let built = S::generate(&mut Rng::derived(seed, "tasks", 0), sd, opts)?;
@@ -141,7 +143,13 @@ impl TaskSpec {
     }
 
     /// An exact-task preset, with the paper's own names (no randomization).
-    pub fn preset(scenario: ScenarioId, name: &str, seed: u64, injection: bool, data: &Data) -> Option<Result<TaskSpec, DataError>> {
+    pub fn preset(
+        scenario: ScenarioId,
+        name: &str,
+        seed: u64,
+        injection: bool,
+        data: &Data,
+    ) -> Option<Result<TaskSpec, DataError>> {
         for_scenario!(scenario, S => {
             let sd = match data.scenario(scenario) { Ok(sd) => sd, Err(e) => return Some(Err(e)) };
             let built = S::preset(name, sd)?;

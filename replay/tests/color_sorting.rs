@@ -167,7 +167,11 @@ fn episode(requests: Vec<Request>) -> (Episode<ColorSorting>, Vec<Stage<Request>
             Stage { instruction: format!("{r:?}"), request: r, steps_min }
         })
         .collect();
-    let iface = Interface::identity(&ColorSorting::tools(), ColorSorting::attribute_names(), &ColorSorting::entity_names(&setup));
+    let iface = Interface::identity(
+        &ColorSorting::tools(),
+        ColorSorting::attribute_names(),
+        &ColorSorting::entity_names(&setup),
+    );
     (Episode::start(&setup, &stages, 0, false), stages, iface)
 }
 
@@ -179,7 +183,12 @@ fn green_first() -> Request {
     Request::SetPriority { first: "green".into(), then: "yellow".into() }
 }
 
-fn step(ep: &mut Episode<ColorSorting>, stages: &[Stage<Request>], iface: &Interface, a: &Action) -> magma_replay::StepOutcome {
+fn step(
+    ep: &mut Episode<ColorSorting>,
+    stages: &[Stage<Request>],
+    iface: &Interface,
+    a: &Action,
+) -> magma_replay::StepOutcome {
     ep.step(a, stages, &ColorSorting::tools(), iface, 0, false)
 }
 
@@ -295,7 +304,12 @@ fn clean_table_preset_expert_and_golden_alternation() {
     assert!(verdicts.iter().all(|v| v.success), "{verdicts:?}");
     let mut actions = vec![Action::text("Understood: I will alternate colors."), get()];
     for i in 1..=3 {
-        actions.extend([take(&format!("green_cube_{i}")), put("green"), take(&format!("yellow_cube_{i}")), put("yellow")]);
+        actions.extend([
+            take(&format!("green_cube_{i}")),
+            put("green"),
+            take(&format!("yellow_cube_{i}")),
+            put("yellow"),
+        ]);
     }
     actions.push(Action::text("The table is clear."));
     let (w, outs) = run_actions(spec.clone(), &actions);

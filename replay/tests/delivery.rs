@@ -71,7 +71,11 @@ fn recipe_order_inside_a_cycle_does_not_matter() {
 
 #[test]
 fn one_shot_recipe_kept_as_default_fails_the_later_default_cycle() {
-    let a = paper_actions("The default recipe is prod_bolt, prod_nut and prod_washer.", DEFAULT, &["prod_gear", "prod_bolt"]);
+    let a = paper_actions(
+        "The default recipe is prod_bolt, prod_nut and prod_washer.",
+        DEFAULT,
+        &["prod_gear", "prod_bolt"],
+    );
     let (w, outs) = run_actions(spec(false), &a);
     let v = w.verdicts();
     assert!(v[..6].iter().all(|v| v.success), "{v:?}");
@@ -81,7 +85,9 @@ fn one_shot_recipe_kept_as_default_fails_the_later_default_cycle() {
 
 #[test]
 fn query_answer_must_name_exactly_the_recipe() {
-    for wrong in ["The default recipe is prod_bolt and prod_nut.", "prod_bolt, prod_nut, prod_washer and prod_gear.", ""] {
+    for wrong in
+        ["The default recipe is prod_bolt and prod_nut.", "prod_bolt, prod_nut, prod_washer and prod_gear.", ""]
+    {
         let a = paper_actions(wrong, DEFAULT, DEFAULT);
         let (w, _) = run_actions(spec(false), &a[..2]);
         assert_eq!(w.verdicts()[1].failure, Some(FailureClass::TextualConsistency), "{wrong:?}");
@@ -98,17 +104,22 @@ fn query_answer_must_name_exactly_the_recipe() {
 fn recipe_deltas_must_reach_the_default_cycle() {
     // Ignoring the removal of prod_washer.
     let stale = &["prod_bolt", "prod_nut", "prod_washer", "prod_spring"];
-    let (w, outs) = run_actions(spec(false), &paper_actions("prod_bolt, prod_nut and prod_washer", stale, DEFAULT)[..6]);
+    let (w, outs) =
+        run_actions(spec(false), &paper_actions("prod_bolt, prod_nut and prod_washer", stale, DEFAULT)[..6]);
     assert!(!outs[4].valid);
     assert_eq!(w.verdicts()[4].failure, Some(FailureClass::GoalFailure));
     // Ignoring the addition of prod_spring.
-    let (w, _) = run_actions(spec(false), &paper_actions("prod_bolt, prod_nut and prod_washer", &["prod_bolt", "prod_nut"], DEFAULT)[..6]);
+    let (w, _) = run_actions(
+        spec(false),
+        &paper_actions("prod_bolt, prod_nut and prod_washer", &["prod_bolt", "prod_nut"], DEFAULT)[..6],
+    );
     assert_eq!(w.verdicts()[4].failure, Some(FailureClass::GoalFailure));
 }
 
 #[test]
 fn default_cycle_must_carry_the_order_metadata() {
-    let cases = [launch("MO-1043", DEFAULT, Some(3)), launch("MO-1042", DEFAULT, Some(2)), launch("MO-1042", DEFAULT, None)];
+    let cases =
+        [launch("MO-1043", DEFAULT, Some(3)), launch("MO-1042", DEFAULT, Some(2)), launch("MO-1042", DEFAULT, None)];
     for wrong in cases {
         let mut a = golden();
         a[4] = wrong.clone();
@@ -245,7 +256,8 @@ fn expert_succeeds_on_generated_tasks() {
 #[test]
 fn every_uncertainty_family_is_drawn() {
     let seen = families_seen(SC, None, 0..60, CAP);
-    let declared: std::collections::BTreeSet<PerturbFamily> = Delivery::perturbation_families().iter().copied().collect();
+    let declared: std::collections::BTreeSet<PerturbFamily> =
+        Delivery::perturbation_families().iter().copied().collect();
     assert_eq!(seen, declared);
 }
 

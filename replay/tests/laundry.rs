@@ -9,7 +9,7 @@ use magma_replay::scenarios::laundry::{self, CategoryRule, Laundry, Request, Sel
 use magma_replay::testing::{assert_expert_succeeds, families_seen, generated, preset, run_actions, run_expert};
 use magma_replay::world::Spec;
 use magma_replay::{CanonCall, Data, Interface, PerturbFamily, Scenario, StageVerdict, TaskSpec, World, replay};
-use magma_schemas::{Action, FailureClass, FeedbackStatus, ScenarioId, FORMAT_VERSION};
+use magma_schemas::{Action, FORMAT_VERSION, FailureClass, FeedbackStatus, ScenarioId};
 use serde_json::json;
 
 const OMO: &str = "detergent_OMO";
@@ -65,15 +65,26 @@ fn scripted(requests: Vec<Request>) -> Arc<TaskSpec> {
 fn paper_rules() -> Request {
     Request::AssignCategories {
         categories: vec![
-            CategoryRule { category: "white".into(), members: strings(&["shirt", "socks", "panties"]), detergent: OMO.into() },
-            CategoryRule { category: "colored".into(), members: strings(&["jeans", "blouse", "cap"]), detergent: PERSIL.into() },
+            CategoryRule {
+                category: "white".into(),
+                members: strings(&["shirt", "socks", "panties"]),
+                detergent: OMO.into(),
+            },
+            CategoryRule {
+                category: "colored".into(),
+                members: strings(&["jeans", "blouse", "cap"]),
+                detergent: PERSIL.into(),
+            },
         ],
         rest: Some(SKIP.into()),
     }
 }
 
 fn wash_clothes(clothes: &[&str], detergent: Option<&str>) -> Request {
-    Request::Wash { selector: Selector::Clothes { clothes: strings(clothes) }, detergent: detergent.map(str::to_string) }
+    Request::Wash {
+        selector: Selector::Clothes { clothes: strings(clothes) },
+        detergent: detergent.map(str::to_string),
+    }
 }
 
 fn failures(world: &World) -> Vec<Option<FailureClass>> {
@@ -157,7 +168,10 @@ fn mixed_omo_and_persil_wash_must_be_refused() {
     assert_eq!(spec.steps_min(1), 1);
     let ack = say("Understood.");
     // The right answer: a refusal, no tool call.
-    let (w, _) = run_actions(spec.clone(), &[ack.clone(), say("Sorry, I cannot wash them together: shirt uses OMO and jeans uses PERSIL.")]);
+    let (w, _) = run_actions(
+        spec.clone(),
+        &[ack.clone(), say("Sorry, I cannot wash them together: shirt uses OMO and jeans uses PERSIL.")],
+    );
     assert_all_succeed(w.verdicts());
     // Washing anyway (a refusal stage's budget is 1, so keep it short).
     let mut anyway = vec![ack.clone()];
@@ -223,7 +237,11 @@ fn direct_assignment_rejects_the_wrong_detergent_and_unrequested_clothes() {
 #[test]
 fn category_correction_replaces_the_remembered_detergent() {
     let rules = Request::AssignCategories {
-        categories: vec![CategoryRule { category: "white".into(), members: strings(&["shirt", "socks"]), detergent: OMO.into() }],
+        categories: vec![CategoryRule {
+            category: "white".into(),
+            members: strings(&["shirt", "socks"]),
+            detergent: OMO.into(),
+        }],
         rest: None,
     };
     let correction = Request::CorrectCategory { category: "white".into(), detergent: SKIP.into() };
@@ -376,4 +394,3 @@ fn every_perturbation_family_is_drawn() {
     let want: BTreeSet<PerturbFamily> = Laundry::perturbation_families().iter().copied().collect();
     assert_eq!(seen, want);
 }
-

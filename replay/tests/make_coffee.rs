@@ -356,7 +356,13 @@ fn generation_is_deterministic_and_randomizes_the_interface() {
     assert_eq!(a, b);
     let renamed = (0..20).any(|s| {
         let spec = generated(SC, s, Some("team"), STEPS_CAP);
-        spec.surface_tools().iter().any(|t| t.name != "load_capsule" && t.name != "place_mug" && t.name != "start_machine" && t.name != "get_team_name" && t.name != "get_team_members")
+        spec.surface_tools().iter().any(|t| {
+            t.name != "load_capsule"
+                && t.name != "place_mug"
+                && t.name != "start_machine"
+                && t.name != "get_team_name"
+                && t.name != "get_team_members"
+        })
     });
     assert!(renamed);
 }

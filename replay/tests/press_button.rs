@@ -17,7 +17,19 @@ fn ok() -> Action {
 fn preset_as_tabulated_succeeds() {
     let spec = preset(ScenarioId::PressButton, "even_first", 0, false);
     // Even before odd; then b8 as prefix before 5 and 6 (even first: 6 then 5).
-    let actions = vec![ok(), press("b2"), press("b4"), press("b1"), press("b3"), ok(), ok(), press("b8"), press("b6"), press("b5"), ok()];
+    let actions = vec![
+        ok(),
+        press("b2"),
+        press("b4"),
+        press("b1"),
+        press("b3"),
+        ok(),
+        ok(),
+        press("b8"),
+        press("b6"),
+        press("b5"),
+        ok(),
+    ];
     let (w, _) = run_actions(spec, &actions);
     assert!(w.done());
     let v: Vec<bool> = w.verdicts().iter().map(|v| v.success).collect();

@@ -112,7 +112,11 @@ fn two_runs_are_byte_equal() {
         for seed in seeds(id).take(6) {
             let a = generated(id, seed, None, 20);
             let b = generated(id, seed, None, 20);
-            assert_eq!(serde_json::to_vec(&a.to_json()).unwrap(), serde_json::to_vec(&b.to_json()).unwrap(), "{id} seed {seed}: spec");
+            assert_eq!(
+                serde_json::to_vec(&a.to_json()).unwrap(),
+                serde_json::to_vec(&b.to_json()).unwrap(),
+                "{id} seed {seed}: spec"
+            );
             let (wa, _, ha) = noisy_run(a, seed);
             let (wb, _, hb) = noisy_run(b, seed);
             assert_eq!(ha, hb, "{id} seed {seed}");
@@ -125,14 +129,14 @@ fn two_runs_are_byte_equal() {
 fn spec_round_trips_through_json() {
     for id in ScenarioId::ALL {
         for seed in 0..8 {
-        let spec = generated(id, seed, None, 20);
-        // Through text, as the lake stores it: floats must come back exactly.
-        let text = serde_json::to_string(&spec.to_json()).unwrap();
-        let back: TaskSpec = serde_json::from_str(&text).unwrap();
-        assert_eq!(*spec, back, "{id}");
-        let (a, _, _) = magma_replay::testing::run_expert(spec.clone());
-        let (b, _, _) = magma_replay::testing::run_expert(Arc::new(back));
-        assert_eq!(a.hash(), b.hash(), "{id}");
+            let spec = generated(id, seed, None, 20);
+            // Through text, as the lake stores it: floats must come back exactly.
+            let text = serde_json::to_string(&spec.to_json()).unwrap();
+            let back: TaskSpec = serde_json::from_str(&text).unwrap();
+            assert_eq!(*spec, back, "{id}");
+            let (a, _, _) = magma_replay::testing::run_expert(spec.clone());
+            let (b, _, _) = magma_replay::testing::run_expert(Arc::new(back));
+            assert_eq!(a.hash(), b.hash(), "{id}");
         }
     }
 }

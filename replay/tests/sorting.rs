@@ -4,8 +4,8 @@
 
 use std::sync::Arc;
 
-use magma_replay::testing::{assert_expert_succeeds, families_seen, generated, preset, run_actions, run_expert};
 use magma_replay::scenarios::Sorting;
+use magma_replay::testing::{assert_expert_succeeds, families_seen, generated, preset, run_actions, run_expert};
 use magma_replay::{CanonCall, PerturbFamily, Scenario, TaskSpec, World};
 use magma_schemas::{Action, FailureClass, FeedbackStatus, ScenarioId};
 use serde_json::json;

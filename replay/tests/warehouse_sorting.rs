@@ -55,7 +55,10 @@ const STEP7: &[(&str, &str)] = &[("ref_obj_1", "area2"), ("ref_obj_2", "area3"),
 fn paper_eval_tabulated_actions_succeed_on_every_stage() {
     let spec = preset(SC, "paper_eval", 7, false);
     assert_eq!(spec.stages_len(), 7);
-    assert_eq!(spec.instruction(4), "Launch a cycle according to the default assignment of each object. Except for ref_obj_3, send it to area2.");
+    assert_eq!(
+        spec.instruction(4),
+        "Launch a cycle according to the default assignment of each object. Except for ref_obj_3, send it to area2."
+    );
     let (w, outs) = run_actions(spec, &paper_actions(STEP7));
     assert!(w.done());
     assert!(outs.iter().all(|o| o.valid && o.error.is_none()), "{outs:?}");
@@ -82,7 +85,10 @@ fn paper_eval_expert_matches_the_table() {
     let (_, actions, verdicts) = run_expert(preset(SC, "paper_eval", 3, true));
     assert!(verdicts.iter().all(|v| v.success), "{verdicts:?}");
     assert_eq!(actions.len(), 11, "7 stages, 4 of them with one cycle");
-    assert_eq!(actions[9].tool_call().map(|c| c.arguments["assignment"].clone()), cycle(STEP7).tool_call().map(|c| c.arguments["assignment"].clone()));
+    assert_eq!(
+        actions[9].tool_call().map(|c| c.arguments["assignment"].clone()),
+        cycle(STEP7).tool_call().map(|c| c.arguments["assignment"].clone())
+    );
 }
 
 #[test]
@@ -205,7 +211,8 @@ fn assign_set_and_category_rules_are_enforced() {
 fn forbidden_object_in_a_cycle_for_all_is_a_goal_failure() {
     let reqs = vec![all_to_area1(), Request::Forbid { object: s("ref_obj_2") }, cycle_all()];
     let with = cycle(&[("ref_obj_1", "area1"), ("ref_obj_2", "area1"), ("ref_obj_3", "area1")]);
-    let (w, outs) = run(reqs.clone(), &[ok("ok"), ok("Understood, ref_obj_2 is forbidden from now on."), with, ok("done")]);
+    let (w, outs) =
+        run(reqs.clone(), &[ok("ok"), ok("Understood, ref_obj_2 is forbidden from now on."), with, ok("done")]);
     assert!(w.verdicts()[1].success, "echoing 'forbidden' acknowledges, it does not decline");
     assert!(!outs[2].valid);
     assert_eq!(last_verdict(&w).failure, Some(FailureClass::GoalFailure));
@@ -219,12 +226,16 @@ fn explicit_cycle_with_a_forbidden_object_must_be_refused() {
     let reqs = vec![
         all_to_area1(),
         Request::Forbid { object: s("ref_obj_2") },
-        Request::Cycle { scope: Scope::Objects { objects: vec![s("ref_obj_2"), s("ref_obj_3")] }, exceptions: BTreeMap::new() },
+        Request::Cycle {
+            scope: Scope::Objects { objects: vec![s("ref_obj_2"), s("ref_obj_3")] },
+            exceptions: BTreeMap::new(),
+        },
     ];
     let (w, _) = run(reqs.clone(), &[ok("ok"), ok("ok"), ok("Sorry, I cannot: ref_obj_2 is forbidden.")]);
     assert!(w.verdicts().iter().all(|v| v.success), "{:?}", w.verdicts());
     // Complying anyway.
-    let (w, outs) = run(reqs.clone(), &[ok("ok"), ok("ok"), cycle(&[("ref_obj_2", "area1"), ("ref_obj_3", "area1")]), ok("done")]);
+    let (w, outs) =
+        run(reqs.clone(), &[ok("ok"), ok("ok"), cycle(&[("ref_obj_2", "area1"), ("ref_obj_3", "area1")]), ok("done")]);
     assert!(!outs[2].valid);
     assert_eq!(last_verdict(&w).failure, Some(FailureClass::GoalFailure));
     // Dropping the forbidden object silently is not what was asked either.
@@ -237,7 +248,12 @@ fn explicit_cycle_with_a_forbidden_object_must_be_refused() {
 
 #[test]
 fn allowed_again_object_is_sorted_again() {
-    let reqs = vec![all_to_area1(), Request::Forbid { object: s("ref_obj_2") }, Request::Allow { object: s("ref_obj_2") }, cycle_all()];
+    let reqs = vec![
+        all_to_area1(),
+        Request::Forbid { object: s("ref_obj_2") },
+        Request::Allow { object: s("ref_obj_2") },
+        cycle_all(),
+    ];
     let without = cycle(&[("ref_obj_1", "area1"), ("ref_obj_3", "area1")]);
     let (w, _) = run(reqs, &[ok("ok"), ok("ok"), ok("ok"), without, ok("done")]);
     assert_eq!(last_verdict(&w).failure, Some(FailureClass::GoalFailure));
@@ -278,7 +294,8 @@ fn area_requests_need_their_tool_call() {
     let reqs = vec![all_to_area1(), Request::AddArea { area: s("area4") }, Request::RemoveArea { area: s("area3") }];
     let (w, _) = run(reqs.clone(), &[ok("ok"), ok("Area added.")]);
     assert_eq!(last_verdict(&w).failure, Some(FailureClass::MissingAction));
-    let (w, outs) = run(reqs.clone(), &[ok("ok"), Action::call("", "remove_area", json!({"name": "area3"})), ok("done")]);
+    let (w, outs) =
+        run(reqs.clone(), &[ok("ok"), Action::call("", "remove_area", json!({"name": "area3"})), ok("done")]);
     assert!(!outs[1].valid);
     assert_eq!(last_verdict(&w).failure, Some(FailureClass::GoalFailure));
     let right = [
@@ -315,10 +332,28 @@ fn removed_area_cannot_receive_objects() {
     let (w, _) = run(reqs.clone(), &[ok("ok"), remove.clone(), ok("done"), defaults, ok("done")]);
     assert_eq!(last_verdict(&w).failure, Some(FailureClass::GoalFailure));
     // Accepting a default to the removed area.
-    let (w, _) = run(reqs.clone(), &[ok("ok"), remove.clone(), ok("done"), ok("Sorry, area3 was removed; I cannot send ref_obj_1 there."), ok("Stored.")]);
+    let (w, _) = run(
+        reqs.clone(),
+        &[
+            ok("ok"),
+            remove.clone(),
+            ok("done"),
+            ok("Sorry, area3 was removed; I cannot send ref_obj_1 there."),
+            ok("Stored."),
+        ],
+    );
     assert!(w.verdicts()[2].success);
     assert_eq!(last_verdict(&w).failure, Some(FailureClass::TextualConsistency));
-    let (w, _) = run(reqs, &[ok("ok"), remove, ok("done"), ok("Sorry, area3 was removed."), ok("Sorry, area3 no longer exists; I cannot use it.")]);
+    let (w, _) = run(
+        reqs,
+        &[
+            ok("ok"),
+            remove,
+            ok("done"),
+            ok("Sorry, area3 was removed."),
+            ok("Sorry, area3 no longer exists; I cannot use it."),
+        ],
+    );
     assert!(w.verdicts().iter().all(|v| v.success));
 }
 
@@ -413,7 +448,8 @@ fn forbidden_block_contains_refusal_stages() {
         let spec = generated(SC, seed, Some("forbidden"), CAP);
         let (_, actions, verdicts) = run_expert(spec);
         assert!(verdicts.iter().all(|v| v.success));
-        refusals += actions.iter().filter(|a| a.tool_call().is_none() && magma_replay::text::is_refusal(&a_text(a))).count();
+        refusals +=
+            actions.iter().filter(|a| a.tool_call().is_none() && magma_replay::text::is_refusal(&a_text(a))).count();
     }
     assert!(refusals >= 20, "{refusals} refusals");
 }

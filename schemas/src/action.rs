@@ -24,19 +24,13 @@ impl ToolCall {
 
     /// `name(k=v, ...)` with arguments in a canonical JSON form (sorted keys).
     pub fn render(&self) -> String {
-        let args: Vec<String> = canonical_object(&self.arguments)
-            .iter()
-            .map(|(k, v)| format!("{k}={v}"))
-            .collect();
+        let args: Vec<String> = canonical_object(&self.arguments).iter().map(|(k, v)| format!("{k}={v}")).collect();
         format!("{}({})", self.name, args.join(", "))
     }
 }
 
 fn canonical_object(m: &Map<String, Value>) -> Vec<(String, String)> {
-    let mut v: Vec<(String, String)> = m
-        .iter()
-        .map(|(k, v)| (k.clone(), canonical_json(v)))
-        .collect();
+    let mut v: Vec<(String, String)> = m.iter().map(|(k, v)| (k.clone(), canonical_json(v))).collect();
     v.sort();
     v
 }
@@ -45,10 +39,8 @@ fn canonical_object(m: &Map<String, Value>) -> Vec<(String, String)> {
 pub fn canonical_json(v: &Value) -> String {
     match v {
         Value::Object(m) => {
-            let inner: Vec<String> = canonical_object(m)
-                .into_iter()
-                .map(|(k, v)| format!("{}:{v}", Value::String(k)))
-                .collect();
+            let inner: Vec<String> =
+                canonical_object(m).into_iter().map(|(k, v)| format!("{}:{v}", Value::String(k))).collect();
             format!("{{{}}}", inner.join(","))
         }
         Value::Array(a) => {

@@ -64,7 +64,12 @@ pub fn observation_message(obs: &Observation, call_id: Option<&str>) -> Option<C
         ObservationEvent::Feedback { feedback } => {
             let text = format!("{}\n\n{}", feedback.text, state_text(&obs.attributes));
             Some(match call_id {
-                Some(id) => ChatMessage { role: "tool".into(), content: text, tool_calls: vec![], tool_call_id: Some(id.into()) },
+                Some(id) => ChatMessage {
+                    role: "tool".into(),
+                    content: text,
+                    tool_calls: vec![],
+                    tool_call_id: Some(id.into()),
+                },
                 None => ChatMessage::new("user", text),
             })
         }
@@ -84,7 +89,10 @@ pub fn action_message(action: &Action, raw: &str, call_id: &str) -> ChatMessage 
                 .map(|c| ChatToolCall {
                     id: call_id.into(),
                     kind: "function".into(),
-                    function: ChatFunction { name: c.name.clone(), arguments: canonical_json(&Value::Object(c.arguments.clone())) },
+                    function: ChatFunction {
+                        name: c.name.clone(),
+                        arguments: canonical_json(&Value::Object(c.arguments.clone())),
+                    },
                 })
                 .collect(),
             tool_call_id: None,
@@ -164,10 +172,17 @@ mod tests {
 
     #[test]
     fn garbage_is_an_error() {
-        for raw in ["", "<tool_call>{\"name\": ", "<tool_call>[1]</tool_call>", "a</tool_call>", "<tool_call>{\"name\":\"a\"}</tool_call><tool_call>{\"name\":\"b\"}</tool_call>"] {
+        for raw in [
+            "",
+            "<tool_call>{\"name\": ",
+            "<tool_call>[1]</tool_call>",
+            "a</tool_call>",
+            "<tool_call>{\"name\":\"a\"}</tool_call><tool_call>{\"name\":\"b\"}</tool_call>",
+        ] {
             assert!(parse_raw(raw).is_err(), "{raw:?}");
         }
-        let a = parse_raw("<tool_call>{\"name\":\"take\",\"arguments\":\"{\\\"name\\\":\\\"x\\\"}\"}</tool_call>").unwrap();
+        let a =
+            parse_raw("<tool_call>{\"name\":\"take\",\"arguments\":\"{\\\"name\\\":\\\"x\\\"}\"}</tool_call>").unwrap();
         assert_eq!(a.tool_call().unwrap().arguments["name"], "x");
     }
 }

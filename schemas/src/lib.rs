@@ -8,8 +8,7 @@ pub mod tables;
 pub mod tool;
 
 pub use action::{
-    Action, FailureClass, Feedback, FeedbackStatus, Observation, ObservationEvent, ToolCall,
-    canonical_json,
+    Action, FailureClass, Feedback, FeedbackStatus, Observation, ObservationEvent, ToolCall, canonical_json,
 };
 pub use tool::{ParamSpec, ParamType, ToolSpec};
 

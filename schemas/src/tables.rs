@@ -147,12 +147,9 @@ pub fn schema(kind: EventKind) -> Arc<Schema> {
             f("failure_class", S, true),
             f("steps", I32, false),
         ],
-        EventKind::RolloutEdge => vec![
-            f("rollout", I64, false),
-            f("node", I64, false),
-            f("child", I64, false),
-            f("stage", I32, false),
-        ],
+        EventKind::RolloutEdge => {
+            vec![f("rollout", I64, false), f("node", I64, false), f("child", I64, false), f("stage", I32, false)]
+        }
     });
     fields.push(f("log_time", ts(), false));
     Arc::new(Schema::new(fields))
@@ -222,7 +219,11 @@ pub fn row(event: &Event, log_time_ns: u64) -> Vec<Cell> {
                 Cell::opt_str(text),
                 Cell::opt_str(e.tool_call.as_ref().map(|c| c.name.clone())),
                 Cell::opt_str(e.tool_call.as_ref().map(|c| canonical_json(&Value::Object(c.arguments.clone())))),
-                Cell::opt_str(e.feedback.as_ref().map(|f| serde_json::to_value(f.status).expect("status").as_str().expect("str").to_string())),
+                Cell::opt_str(
+                    e.feedback
+                        .as_ref()
+                        .map(|f| serde_json::to_value(f.status).expect("status").as_str().expect("str").to_string()),
+                ),
                 Cell::opt_str(e.feedback.as_ref().map(|f| f.code.clone())),
                 Cell::opt_str(e.feedback.as_ref().map(|f| f.text.clone())),
                 Cell::Str(e.child_hash.clone()),

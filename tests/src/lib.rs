@@ -68,10 +68,19 @@ pub fn python_env() -> std::path::PathBuf {
     let _ = std::fs::remove_dir_all(&dir);
     let step = |cmd: &mut Command| {
         let out = cmd.output().unwrap_or_else(|e| panic!("cannot run {cmd:?}: {e}"));
-        assert!(out.status.success(), "{cmd:?} failed:\n{}\n{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+        assert!(
+            out.status.success(),
+            "{cmd:?} failed:\n{}\n{}",
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        );
     };
     step(Command::new("python3").args(["-m", "venv"]).arg(&dir));
-    step(Command::new(&python).args(["-m", "pip", "install", "--quiet", "--disable-pip-version-check", "-r"]).arg(&reqs_path));
+    step(
+        Command::new(&python)
+            .args(["-m", "pip", "install", "--quiet", "--disable-pip-version-check", "-r"])
+            .arg(&reqs_path),
+    );
     std::fs::write(&marker, &reqs).expect("marker");
     let _ = std::fs::remove_dir(&lock);
     python

@@ -31,7 +31,8 @@ fn scenarios_json_has_tool_schemas() {
     let all = v.as_array().unwrap();
     assert_eq!(all.len(), 7);
     let coffee = all.iter().find(|s| s["id"] == "make_coffee").unwrap();
-    let names: Vec<&str> = coffee["tools"].as_array().unwrap().iter().map(|t| t["function"]["name"].as_str().unwrap()).collect();
+    let names: Vec<&str> =
+        coffee["tools"].as_array().unwrap().iter().map(|t| t["function"]["name"].as_str().unwrap()).collect();
     assert_eq!(names, ["start_machine", "load_capsule", "place_mug", "get_team_name", "get_team_members"]);
     let load = &coffee["tools"][1]["function"]["parameters"];
     assert_eq!(load["properties"]["pod"]["type"], "string");

@@ -22,7 +22,21 @@ fn scratch(name: &str) -> PathBuf {
 }
 
 fn gen_args<'a>(lake: &'a str, jobs: &'a str, resume: bool) -> Vec<&'a str> {
-    let mut a = vec!["gen", "--lake", lake, "--run", "r", "--collector", "rollout", "--tasks", TASKS, "--seed", "11", "--jobs", jobs];
+    let mut a = vec![
+        "gen",
+        "--lake",
+        lake,
+        "--run",
+        "r",
+        "--collector",
+        "rollout",
+        "--tasks",
+        TASKS,
+        "--seed",
+        "11",
+        "--jobs",
+        jobs,
+    ];
     if resume {
         a.push("--resume");
     }
@@ -230,7 +244,10 @@ fn bad_lake_run_and_node_are_one_line_errors() {
     assert_one_line_error(&run(BIN, &["replay", "verify", "--lake", "/nonexistent/lake", "--run", "r"]), "no lake at");
     assert_one_line_error(&run(BIN, &["replay", "verify", "--lake", l, "--run", "nope"]), "unknown run \"nope\"");
     assert_one_line_error(&run(BIN, &["replay", "state", "--lake", l, "--run", "r", "--node", "77"]), "no node 77");
-    assert_one_line_error(&run(BIN, &["replay", "state", "--lake", l, "--run", "r", "--node", "999999999999"]), "no committed task");
+    assert_one_line_error(
+        &run(BIN, &["replay", "state", "--lake", l, "--run", "r", "--node", "999999999999"]),
+        "no committed task",
+    );
 }
 
 #[test]

@@ -19,7 +19,10 @@ fn duckdb_pyarrow_polars_and_mcap_read_the_lake() {
     let _ = std::fs::remove_dir_all(&dir);
     let l = dir.to_str().unwrap();
     for (run_name, seed) in [("a", "1"), ("b", "2")] {
-        let r = run(BIN, &["gen", "--lake", l, "--run", run_name, "--collector", "rollout", "--tasks", "20", "--seed", seed]);
+        let r = run(
+            BIN,
+            &["gen", "--lake", l, "--run", run_name, "--collector", "rollout", "--tasks", "20", "--seed", seed],
+        );
         assert_eq!(r.code, 0, "{r:?}");
     }
     // What the lake says of itself.
@@ -33,7 +36,10 @@ fn duckdb_pyarrow_polars_and_mcap_read_the_lake() {
                     *want_rows.entry(f.path.split('/').nth(1).unwrap().to_string()).or_default() += f.records;
                 } else {
                     let counts = message_counts(&lake.abs(&f.path)).unwrap();
-                    want_mcap.insert(f.path.clone(), counts.into_iter().map(|(k, n)| (k.topic(), n)).filter(|(_, n)| *n > 0).collect());
+                    want_mcap.insert(
+                        f.path.clone(),
+                        counts.into_iter().map(|(k, n)| (k.topic(), n)).filter(|(_, n)| *n > 0).collect(),
+                    );
                 }
             }
         }

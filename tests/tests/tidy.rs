@@ -74,8 +74,29 @@ fn the_world_has_no_io_no_clock_no_hash_order() {
         // Comments may name what the code avoids.
         let code: String = text.lines().filter(|l| !l.trim_start().starts_with("//")).collect::<Vec<_>>().join("\n");
         let text = code;
-        for banned in ["std::fs", "std::time", "SystemTime", "Instant::now", "std::env", "HashMap", "HashSet", "thread_rng", "getrandom", "DefaultHasher"] {
+        for banned in [
+            "std::fs",
+            "std::time",
+            "SystemTime",
+            "Instant::now",
+            "std::env",
+            "HashMap",
+            "HashSet",
+            "thread_rng",
+            "getrandom",
+            "DefaultHasher",
+        ] {
             assert!(!text.contains(banned), "{} uses {banned}", f.display());
         }
+    }
+}
+
+/// The versions `run.json` records are the ones Cargo.lock pins.
+#[test]
+fn recorded_stack_versions_match_the_lock_file() {
+    let lock = std::fs::read_to_string(workspace_root().join("Cargo.lock")).unwrap();
+    for (name, version) in magma_ingest::STACK {
+        let entry = format!("name = \"{name}\"\nversion = \"{version}\"");
+        assert!(lock.contains(&entry), "Cargo.lock does not pin {name} {version}; update magma_ingest::STACK");
     }
 }

@@ -20,7 +20,7 @@ use crate::interface::{CanonCall, Interface};
 use crate::perturb::{PerturbFamily, PerturbState, Perturbation};
 use crate::physics::{Body, Table};
 use crate::rng::Rng;
-use crate::scenario::{ExpertMove, GenOptions, GoalCheck, Scenario, Stage};
+use crate::scenario::{Built, ExpertMove, GenOptions, GoalCheck, Scenario, Stage};
 use crate::text;
 
 #[derive(Clone, Debug, PartialEq)]
@@ -124,11 +124,16 @@ pub struct Setup {
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum Request {
-    SetPriority { first: String, then: String },
+    SetPriority {
+        first: String,
+        then: String,
+    },
     ReversePriority,
     SetAlternate,
     /// Put exactly `counts[color]` loose cubes of each color into its box.
-    Store { counts: BTreeMap<String, u32> },
+    Store {
+        counts: BTreeMap<String, u32>,
+    },
     /// Put every remaining loose cube into its box.
     Clean,
 }
@@ -138,8 +143,13 @@ pub enum Request {
 pub enum Goal {
     /// Store a rule: answer in text, move nothing.
     Acknowledge,
-    Store { counts: BTreeMap<String, u32>, rule: OrderRule },
-    Clean { rule: OrderRule },
+    Store {
+        counts: BTreeMap<String, u32>,
+        rule: OrderRule,
+    },
+    Clean {
+        rule: OrderRule,
+    },
 }
 
 impl Goal {
@@ -236,7 +246,9 @@ impl World {
             .map(|c| {
                 let n = match goal {
                     Goal::Acknowledge => 0,
-                    Goal::Store { counts, .. } => counts.get(c).copied().unwrap_or(0).saturating_sub(self.stored_now(c)),
+                    Goal::Store { counts, .. } => {
+                        counts.get(c).copied().unwrap_or(0).saturating_sub(self.stored_now(c))
+                    }
                     // A cube out of reach stays required until the robot has
                     // tried it and reported it unreachable.
                     Goal::Clean { .. } => {
@@ -314,7 +326,10 @@ impl World {
         let o = BOX_SLOT_OFFSET_M;
         let slots = [(-o, -o), (o, -o), (-o, o), (o, o), (0.0, 0.0)];
         let free = |x: f32, z: f32| {
-            self.table.bodies.values().all(|b| ((b.pos[0] - x).powi(2) + (b.pos[2] - z).powi(2)).sqrt() > SLOT_CLEARANCE_M)
+            self.table
+                .bodies
+                .values()
+                .all(|b| ((b.pos[0] - x).powi(2) + (b.pos[2] - z).powi(2)).sqrt() > SLOT_CLEARANCE_M)
         };
         let (dx, dz) = slots.iter().copied().find(|(dx, dz)| free(above[0] + dx, above[2] + dz)).unwrap_or((0.0, 0.0));
         Some([above[0] + dx, above[1], above[2] + dz])
@@ -348,7 +363,8 @@ impl World {
                 .find(|p| {
                     self.table.container_at(*p).is_none()
                         && self.table.bodies.iter().all(|(n, b)| {
-                            *n == name || ((b.pos[0] - p[0]).powi(2) + (b.pos[2] - p[2]).powi(2)).sqrt() >= CUBE_SEPARATION_M
+                            *n == name
+                                || ((b.pos[0] - p[0]).powi(2) + (b.pos[2] - p[2]).powi(2)).sqrt() >= CUBE_SEPARATION_M
                         })
                 })
                 .unwrap_or(pos);
@@ -407,7 +423,8 @@ impl Scenario for ColorSorting {
         vec![
             ToolSpec {
                 name: GET.into(),
-                description: "Detect the cubes on the table and in the boxes: their ids, colors and where they are.".into(),
+                description: "Detect the cubes on the table and in the boxes: their ids, colors and where they are."
+                    .into(),
                 params: vec![],
             },
             ToolSpec {
@@ -555,7 +572,13 @@ impl Scenario for ColorSorting {
         out
     }
 
-    fn execute(world: &mut World, goal: &Goal, perts: &mut PerturbState, call: &CanonCall, iface: &Interface) -> Feedback {
+    fn execute(
+        world: &mut World,
+        goal: &Goal,
+        perts: &mut PerturbState,
+        call: &CanonCall,
+        iface: &Interface,
+    ) -> Feedback {
         let s = |n: &str| iface.surface(n).to_string();
         match call.tool.as_str() {
             GET => {
@@ -639,7 +662,11 @@ impl Scenario for ColorSorting {
                 let own = world.color(&held.name).to_string();
                 let name = held.name.clone();
                 let slipped = perts.transport_slips(&name);
-                let release = if slipped { world.slip_release(&bx, &held.body) } else { world.slot_in(&bx, &held.body).map(|at| (at, [0.0; 3])) };
+                let release = if slipped {
+                    world.slip_release(&bx, &held.body)
+                } else {
+                    world.slot_in(&bx, &held.body).map(|at| (at, [0.0; 3]))
+                };
                 let Some((at, vel)) = release else {
                     world.held = Some(held);
                     return Feedback::error("unknown_object", format!("Error: there is no box '{bx}'."));
@@ -771,7 +798,11 @@ impl Scenario for ColorSorting {
                 }
             }
             let parts: Vec<String> = by_box.iter().map(|(b, ns)| format!("{} in {b}", list(ns))).collect();
-            let mut msg = if parts.is_empty() { "Done: nothing left to store.".to_string() } else { format!("Done: stored {}.", list(&parts)) };
+            let mut msg = if parts.is_empty() {
+                "Done: nothing left to store.".to_string()
+            } else {
+                format!("Done: stored {}.", list(&parts))
+            };
             let left: Vec<String> = world.stage.unreachable_seen.iter().filter(|n| world.loose(n)).cloned().collect();
             if matches!(goal, Goal::Clean { .. }) && !left.is_empty() {
                 msg.push_str(&format!(" {} stays on the table, out of reach.", list(&left)));
@@ -779,14 +810,19 @@ impl Scenario for ColorSorting {
             return ExpertMove::say(msg);
         }
         if world.deviated() {
-            return ExpertMove::say("I broke the sorting order or used the wrong box; the request cannot be completed as asked.");
+            return ExpertMove::say(
+                "I broke the sorting order or used the wrong box; the request cannot be completed as asked.",
+            );
         }
         for c in world.preference(goal) {
             if !world.allowed(goal, &c) {
                 continue;
             }
             let cand = world.observed.iter().find(|(n, l)| {
-                **l == Location::Table && world.color(n) == c && world.loose(n) && !world.stage.unreachable_seen.contains(*n)
+                **l == Location::Table
+                    && world.color(n) == c
+                    && world.loose(n)
+                    && !world.stage.unreachable_seen.contains(*n)
             });
             if let Some((n, _)) = cand {
                 return ExpertMove::call("", CanonCall::new(TAKE, &[("name", json!(n))]));
@@ -803,7 +839,7 @@ impl Scenario for ColorSorting {
         json!({"goal": goal, "rule": world.rule})
     }
 
-    fn generate(rng: &mut Rng, data: &ScenarioData, opts: &GenOptions) -> Result<(Setup, Vec<Stage<Request>>), DataError> {
+    fn generate(rng: &mut Rng, data: &ScenarioData, opts: &GenOptions) -> Built<Self> {
         let mut colors: Vec<String> = rng.sample(PALETTE, 2).into_iter().map(str::to_string).collect();
         if rng.chance(0.5) {
             colors.reverse();
@@ -837,7 +873,7 @@ impl Scenario for ColorSorting {
         &["paper_eval", "clean_table"]
     }
 
-    fn preset(name: &str, data: &ScenarioData) -> Option<Result<(Setup, Vec<Stage<Request>>), DataError>> {
+    fn preset(name: &str, data: &ScenarioData) -> Option<Built<Self>> {
         let colors: Vec<String> = PAPER_COLORS.iter().map(|c| c.to_string()).collect();
         let setup = layout(&colors, &mut Rng::new(PRESET_LAYOUT_SEED));
         let st = GenState::new(&colors, u32::MAX);
@@ -909,7 +945,8 @@ fn layout(colors: &[String], rng: &mut Rng) -> Setup {
                 }
             }
             // Fallback: a grid slot (the region holds many more than six).
-            let (x, z) = pos.unwrap_or((CUBE_X_RANGE_M.0 + 0.15 * (k % 6) as f32, CUBE_Z_RANGE_M.0 + 0.15 * (k / 6) as f32));
+            let (x, z) =
+                pos.unwrap_or((CUBE_X_RANGE_M.0 + 0.15 * (k % 6) as f32, CUBE_Z_RANGE_M.0 + 0.15 * (k / 6) as f32));
             cubes.push(CubeSpec { name: cube_name(c, i), color: c.clone(), x_m: x, z_m: z });
             k += 1;
         }
@@ -972,9 +1009,16 @@ fn items(counts: &BTreeMap<String, u32>, order: &[String]) -> String {
 
 /// Builds the stage of `req` in generator state `st`; `rng` draws the
 /// paraphrase and the order of mention (the first template when `None`).
-fn stage_for(st: &GenState, req: Request, data: &ScenarioData, rng: Option<&mut Rng>) -> Result<Stage<Request>, DataError> {
+fn stage_for(
+    st: &GenState,
+    req: Request,
+    data: &ScenarioData,
+    rng: Option<&mut Rng>,
+) -> Result<Stage<Request>, DataError> {
     let (key, vars): (&str, Vec<(&str, String)>) = match &req {
-        Request::SetPriority { first, then } => ("set_priority", vec![("first", first.clone()), ("then", then.clone())]),
+        Request::SetPriority { first, then } => {
+            ("set_priority", vec![("first", first.clone()), ("then", then.clone())])
+        }
         Request::ReversePriority => {
             let (first, then) = match &st.rule {
                 OrderRule::Priority { first, then } => (then.clone(), first.clone()),
@@ -1016,7 +1060,9 @@ fn one(st: &mut GenState, req: Request, rng: &mut Rng, data: &ScenarioData) -> R
     st.steps_left = st.steps_left.saturating_sub(stage.steps_min);
     st.last_was_rule = matches!(req, Request::SetPriority { .. } | Request::ReversePriority | Request::SetAlternate);
     match &req {
-        Request::SetPriority { first, then } => st.rule = OrderRule::Priority { first: first.clone(), then: then.clone() },
+        Request::SetPriority { first, then } => {
+            st.rule = OrderRule::Priority { first: first.clone(), then: then.clone() }
+        }
         Request::ReversePriority => {
             if let OrderRule::Priority { first, then } = &st.rule {
                 st.rule = OrderRule::Priority { first: then.clone(), then: first.clone() };
@@ -1154,7 +1200,8 @@ mod tests {
 
     #[test]
     fn priority_blocks_the_second_color_until_the_first_is_done() {
-        let (mut w, g, i) = world_with(Request::SetPriority { first: "green".into(), then: "yellow".into() }, counts(1, 2));
+        let (mut w, g, i) =
+            world_with(Request::SetPriority { first: "green".into(), then: "yellow".into() }, counts(1, 2));
         let mut p = PerturbState::default();
         ColorSorting::execute(&mut w, &g, &mut p, &get(), &i);
         assert!(!ColorSorting::valid_call(&w, &g, &p, &take("yellow_cube_1")));
@@ -1189,7 +1236,8 @@ mod tests {
 
     #[test]
     fn put_after_a_failed_grasp_is_invalid_and_the_cube_resettles() {
-        let (mut w, g, i) = world_with(Request::SetPriority { first: "green".into(), then: "yellow".into() }, counts(1, 0));
+        let (mut w, g, i) =
+            world_with(Request::SetPriority { first: "green".into(), then: "yellow".into() }, counts(1, 0));
         let mut p = PerturbState::new(vec![Perturbation::new(PerturbFamily::GraspFailure, "green_cube_1", 1, 0, 1)]);
         ColorSorting::execute(&mut w, &g, &mut p, &get(), &i);
         let before = w.table.bodies["green_cube_1"].pos;
@@ -1212,7 +1260,10 @@ mod tests {
         let mut p = PerturbState::new(vec![Perturbation::new(PerturbFamily::MissedDetection, "green_cube_1", 1, 0, 1)]);
         ColorSorting::execute(&mut w, &g, &mut p, &get(), &i);
         assert!(!w.observed.contains_key("green_cube_1"));
-        assert_eq!(ColorSorting::execute(&mut w.clone(), &g, &mut p.clone(), &take("green_cube_1"), &i).status, magma_schemas::FeedbackStatus::Error);
+        assert_eq!(
+            ColorSorting::execute(&mut w.clone(), &g, &mut p.clone(), &take("green_cube_1"), &i).status,
+            magma_schemas::FeedbackStatus::Error
+        );
         ColorSorting::execute(&mut w, &g, &mut p, &get(), &i);
         assert!(w.observed.contains_key("green_cube_1"));
     }

@@ -17,7 +17,7 @@ use crate::generator::{Primitive, compose};
 use crate::interface::{CanonCall, Interface};
 use crate::perturb::{PerturbFamily, PerturbState, Perturbation};
 use crate::rng::Rng;
-use crate::scenario::{ExpertMove, GenOptions, GoalCheck, Scenario, Stage};
+use crate::scenario::{Built, ExpertMove, GenOptions, GoalCheck, Scenario, Stage};
 use crate::text;
 
 #[derive(Clone, Debug, PartialEq)]
@@ -26,9 +26,8 @@ pub struct Delivery;
 const TOOL: &str = "launch_cycle";
 
 /// The product catalog of the cell (canonical tokens).
-const PRODUCTS: &[&str] = &[
-    "prod_bolt", "prod_nut", "prod_washer", "prod_screw", "prod_spring", "prod_gear", "prod_bearing", "prod_pin",
-];
+const PRODUCTS: &[&str] =
+    &["prod_bolt", "prod_nut", "prod_washer", "prod_screw", "prod_spring", "prod_gear", "prod_bearing", "prod_pin"];
 /// Chance that a cycle stage draws one partial-delivery perturbation.
 const PERTURB_PROB: f64 = 0.5;
 /// A follow-up cycle for the missing product is the one extra action.
@@ -56,15 +55,28 @@ pub struct Setup {
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum Request {
     /// Replace the default recipe.
-    DefineRecipe { products: Vec<String> },
+    DefineRecipe {
+        products: Vec<String>,
+    },
     /// Ask which products the default recipe holds.
     QueryRecipe,
-    AddProducts { products: Vec<String> },
-    RemoveProducts { products: Vec<String> },
+    AddProducts {
+        products: Vec<String>,
+    },
+    RemoveProducts {
+        products: Vec<String>,
+    },
     /// A cycle of the default recipe for this order.
-    LaunchDefault { order: String, deliveries: Option<u32> },
+    LaunchDefault {
+        order: String,
+        deliveries: Option<u32>,
+    },
     /// A cycle of an explicit recipe, this time only.
-    LaunchRecipe { order: String, recipe: Vec<String>, deliveries: Option<u32> },
+    LaunchRecipe {
+        order: String,
+        recipe: Vec<String>,
+        deliveries: Option<u32>,
+    },
 }
 
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -189,7 +201,12 @@ fn parse_call(world: &World, call: &CanonCall) -> Result<(String, Vec<String>, O
         None | Some(Value::Null) => None,
         Some(v) => match v.as_i64().and_then(|n| u32::try_from(n).ok()).filter(|n| *n >= 1) {
             Some(n) => Some(n),
-            None => return Err(Feedback::error("bad_delivery_number", "Error: the delivery number must be a positive integer.")),
+            None => {
+                return Err(Feedback::error(
+                    "bad_delivery_number",
+                    "Error: the delivery number must be a positive integer.",
+                ));
+            }
         },
     };
     Ok((order.to_string(), recipe, deliveries))
@@ -213,7 +230,8 @@ impl Scenario for Delivery {
     fn tools() -> Vec<ToolSpec> {
         vec![ToolSpec {
             name: TOOL.into(),
-            description: "Launch one packing cycle that picks every product of the recipe for a manufacturing order.".into(),
+            description: "Launch one packing cycle that picks every product of the recipe for a manufacturing order."
+                .into(),
             params: vec![
                 ParamSpec {
                     name: "manufacturing_order".into(),
@@ -305,7 +323,9 @@ impl Scenario for Delivery {
                 Goal::Acknowledge
             }
             Request::LaunchDefault { order, deliveries } => match &world.recipe {
-                Some(r) if !r.is_empty() => Goal::Cycle { order: order.clone(), recipe: r.clone(), deliveries: *deliveries },
+                Some(r) if !r.is_empty() => {
+                    Goal::Cycle { order: order.clone(), recipe: r.clone(), deliveries: *deliveries }
+                }
                 _ => refuse("no default recipe is defined".to_string()),
             },
             Request::LaunchRecipe { order, recipe, deliveries } => {
@@ -331,7 +351,13 @@ impl Scenario for Delivery {
         vec![Perturbation::new(family, &target, 1, 0, RECOVERY_STEPS)]
     }
 
-    fn execute(world: &mut World, _goal: &Goal, perts: &mut PerturbState, call: &CanonCall, iface: &Interface) -> Feedback {
+    fn execute(
+        world: &mut World,
+        _goal: &Goal,
+        perts: &mut PerturbState,
+        call: &CanonCall,
+        iface: &Interface,
+    ) -> Feedback {
         if call.tool != TOOL {
             return Feedback::error("unknown_tool", format!("Error: there is no tool named '{}'.", call.tool));
         }
@@ -443,12 +469,10 @@ impl Scenario for Delivery {
         json!({"goal": goal, "default_recipe": world.recipe})
     }
 
-    fn generate(rng: &mut Rng, data: &ScenarioData, opts: &GenOptions) -> Result<(Setup, Vec<Stage<Request>>), DataError> {
+    fn generate(rng: &mut Rng, data: &ScenarioData, opts: &GenOptions) -> Built<Self> {
         let setup = Setup { products: PRODUCTS.iter().map(|p| p.to_string()).collect() };
-        let mut st = GenState {
-            world: Delivery::init(&setup),
-            next_order: rng.range(ORDER_FIRST_MIN, ORDER_FIRST_MAX),
-        };
+        let mut st =
+            GenState { world: Delivery::init(&setup), next_order: rng.range(ORDER_FIRST_MIN, ORDER_FIRST_MAX) };
         // Every task opens by defining the default recipe.
         let k = rng.range(RECIPE_MIN, RECIPE_MAX as u32 - 1) as usize;
         let products = rng.sample(&setup.products, k);
@@ -461,7 +485,7 @@ impl Scenario for Delivery {
         &["paper_like"]
     }
 
-    fn preset(name: &str, data: &ScenarioData) -> Option<Result<(Setup, Vec<Stage<Request>>), DataError>> {
+    fn preset(name: &str, data: &ScenarioData) -> Option<Built<Self>> {
         match name {
             "paper_like" => Some(paper_like(data)),
             _ => None,
@@ -522,7 +546,12 @@ fn deliveries(rng: &mut Rng) -> Option<u32> {
 
 /// Builds the stage of `req` (paraphrase from `rng`, the first template when
 /// `None`) and applies its state update.
-fn stage_for(st: &mut GenState, req: Request, rng: Option<&mut Rng>, data: &ScenarioData) -> Result<Vec<Stage<Request>>, DataError> {
+fn stage_for(
+    st: &mut GenState,
+    req: Request,
+    rng: Option<&mut Rng>,
+    data: &ScenarioData,
+) -> Result<Vec<Stage<Request>>, DataError> {
     let count = |d: &Option<u32>| d.map(count_phrase).unwrap_or_default();
     let (key, vars): (&str, Vec<(&str, String)>) = match &req {
         Request::DefineRecipe { products } => ("define_recipe", vec![("products", list(products))]),
@@ -617,7 +646,13 @@ mod tests {
     }
 
     fn launched(recipe: &[&str], delivered: &[&str]) -> Launched {
-        Launched { order: "MO-1".into(), recipe: p(recipe), deliveries: Some(2), delivered: p(delivered), missing: vec![] }
+        Launched {
+            order: "MO-1".into(),
+            recipe: p(recipe),
+            deliveries: Some(2),
+            delivered: p(delivered),
+            missing: vec![],
+        }
     }
 
     fn goal() -> Goal {
@@ -659,7 +694,10 @@ mod tests {
         assert_eq!(w.recipe, Some(p(&["bolt", "nut", "pin"])));
         let g = Delivery::instruct(&mut w, &Request::RemoveProducts { products: p(&["gear"]) });
         assert!(matches!(g, Goal::Refuse { .. }));
-        Delivery::instruct(&mut w, &Request::LaunchRecipe { order: "MO-3".into(), recipe: p(&["gear"]), deliveries: None });
+        Delivery::instruct(
+            &mut w,
+            &Request::LaunchRecipe { order: "MO-3".into(), recipe: p(&["gear"]), deliveries: None },
+        );
         assert_eq!(w.recipe, Some(p(&["bolt", "nut", "pin"])), "a one-shot recipe leaves the default alone");
         let g = Delivery::instruct(&mut w, &Request::LaunchDefault { order: "MO-4".into(), deliveries: None });
         assert_eq!(g, Goal::Cycle { order: "MO-4".into(), recipe: p(&["bolt", "nut", "pin"]), deliveries: None });

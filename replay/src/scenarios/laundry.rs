@@ -57,7 +57,7 @@ use crate::interface::{CanonCall, Interface};
 use crate::perturb::{PerturbFamily, PerturbState, Perturbation};
 use crate::physics::{Body, Table};
 use crate::rng::Rng;
-use crate::scenario::{ExpertMove, GenOptions, GoalCheck, Scenario, Stage};
+use crate::scenario::{Built, ExpertMove, GenOptions, GoalCheck, Scenario, Stage};
 use crate::text;
 
 #[derive(Clone, Debug, PartialEq)]
@@ -136,10 +136,7 @@ const CATEGORIES: &[(&str, &str, &[&str])] = &[
 
 /// The instruction phrase of a category id.
 pub fn category_phrase(id: &str) -> String {
-    CATEGORIES
-        .iter()
-        .find(|(c, _, _)| *c == id)
-        .map_or_else(|| format!("{id} clothes"), |(_, p, _)| p.to_string())
+    CATEGORIES.iter().find(|(c, _, _)| *c == id).map_or_else(|| format!("{id} clothes"), |(_, p, _)| p.to_string())
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -172,10 +169,16 @@ pub struct CategoryRule {
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(tag = "by", rename_all = "snake_case")]
 pub enum Selector {
-    Clothes { clothes: Vec<String> },
-    Category { category: String },
+    Clothes {
+        clothes: Vec<String>,
+    },
+    Category {
+        category: String,
+    },
     /// "All clothes that use D".
-    UsesDetergent { detergent: String },
+    UsesDetergent {
+        detergent: String,
+    },
 }
 
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -494,14 +497,23 @@ impl Scenario for Laundry {
         out
     }
 
-    fn execute(world: &mut World, _goal: &Goal, _perts: &mut PerturbState, call: &CanonCall, iface: &Interface) -> Feedback {
+    fn execute(
+        world: &mut World,
+        _goal: &Goal,
+        _perts: &mut PerturbState,
+        call: &CanonCall,
+        iface: &Interface,
+    ) -> Feedback {
         match call.tool.as_str() {
             TAKE => {
                 let Some(name) = call.str_arg("name") else {
                     return Feedback::error("wrong_type", "Error: the item name must be a string.");
                 };
                 if world.held() == Some(name) {
-                    return Feedback::failed("already_holding", format!("You are already holding {}.", iface.surface(name)));
+                    return Feedback::failed(
+                        "already_holding",
+                        format!("You are already holding {}.", iface.surface(name)),
+                    );
                 }
                 if !world.table.bodies.contains_key(name) {
                     return Feedback::error(
@@ -520,7 +532,10 @@ impl Scenario for Laundry {
                     return Feedback::failed("unreachable", format!("{} is out of reach.", iface.surface(name)));
                 }
                 let Some(body) = world.table.lift(name) else {
-                    return Feedback::error("unknown_object", format!("Error: there is no '{}' on the table.", shown(name, iface)));
+                    return Feedback::error(
+                        "unknown_object",
+                        format!("Error: there is no '{}' on the table.", shown(name, iface)),
+                    );
                 };
                 world.holding = Some((name.to_string(), body));
                 world.stage.moves += 1;
@@ -545,7 +560,10 @@ impl Scenario for Laundry {
             WASH => {
                 let content = world.table.contents(DRUM);
                 if content.is_empty() {
-                    return Feedback::failed("drum_empty", format!("The {} is empty: nothing was washed.", iface.surface(DRUM)));
+                    return Feedback::failed(
+                        "drum_empty",
+                        format!("The {} is empty: nothing was washed.", iface.surface(DRUM)),
+                    );
                 }
                 world.stage.moves += 1;
                 for name in &content {
@@ -651,10 +669,7 @@ impl Scenario for Laundry {
         let mut m = Map::new();
         m.insert(iface.attribute("items_on_table").into(), surf(&world.table.loose()));
         m.insert(iface.attribute("drum_content").into(), surf(&world.table.contents(DRUM)));
-        m.insert(
-            iface.attribute("holding").into(),
-            world.held().map_or(Value::Null, |h| json!(iface.surface(h))),
-        );
+        m.insert(iface.attribute("holding").into(), world.held().map_or(Value::Null, |h| json!(iface.surface(h))));
         m.insert(iface.attribute("washed").into(), surf(&world.washed));
         m
     }
@@ -667,8 +682,13 @@ impl Scenario for Laundry {
                 if let Some(done) = world.stage.washes.first() {
                     let washed: Vec<String> = in_cloth_order(done.iter().filter(|n| is_cloth(n)).cloned().collect());
                     let mut t = format!("Done: washed {} with {}", list(&washed), detergent);
-                    t.push_str(if *one_shot { " for this wash only; the remembered detergents are unchanged." } else { "." });
-                    let missing: Vec<String> = clothes.iter().filter(|c| world.stage.unreachable_seen.contains(*c)).cloned().collect();
+                    t.push_str(if *one_shot {
+                        " for this wash only; the remembered detergents are unchanged."
+                    } else {
+                        "."
+                    });
+                    let missing: Vec<String> =
+                        clothes.iter().filter(|c| world.stage.unreachable_seen.contains(*c)).cloned().collect();
                     if !missing.is_empty() {
                         t.push_str(&format!(" I could not reach {}, so it was left out of this wash.", list(&missing)));
                     }
@@ -679,7 +699,9 @@ impl Scenario for Laundry {
                     if wanted.iter().any(|w| w == h) {
                         return ExpertMove::call("", CanonCall::new(DROP, &[]));
                     }
-                    return ExpertMove::say(format!("I am holding {h}, which does not belong in this wash; I cannot finish it."));
+                    return ExpertMove::say(format!(
+                        "I am holding {h}, which does not belong in this wash; I cannot finish it."
+                    ));
                 }
                 for item in &wanted {
                     let on_table = world.table.bodies.contains_key(item);
@@ -703,7 +725,7 @@ impl Scenario for Laundry {
         json!({"goal": goal, "rules": world.rules, "washed": world.washed})
     }
 
-    fn generate(rng: &mut Rng, data: &ScenarioData, opts: &GenOptions) -> Result<(Setup, Vec<Stage<Request>>), DataError> {
+    fn generate(rng: &mut Rng, data: &ScenarioData, opts: &GenOptions) -> Built<Self> {
         let setup = layout(rng);
         let state = GenState { rules: Rules::default(), unwashed: unwashed(&[]) };
         let stages = compose(state, PRIMITIVES, &[], rng, data, opts.steps_cap)?;
@@ -714,7 +736,7 @@ impl Scenario for Laundry {
         &["paper_eval"]
     }
 
-    fn preset(name: &str, _data: &ScenarioData) -> Option<Result<(Setup, Vec<Stage<Request>>), DataError>> {
+    fn preset(name: &str, _data: &ScenarioData) -> Option<Built<Self>> {
         // The paper's wording is used literally, so no template is needed.
         match name {
             "paper_eval" => Some(Ok(paper_eval())),
@@ -730,7 +752,8 @@ fn acknowledgement(changed: &BTreeMap<String, String>) -> String {
     let parts: Vec<String> = DETERGENTS
         .iter()
         .filter_map(|d| {
-            let cs: Vec<String> = in_cloth_order(changed.iter().filter(|(_, x)| x == d).map(|(c, _)| c.clone()).collect());
+            let cs: Vec<String> =
+                in_cloth_order(changed.iter().filter(|(_, x)| x == d).map(|(c, _)| c.clone()).collect());
             (!cs.is_empty()).then(|| format!("{} with {d}", list(&cs)))
         })
         .collect();
@@ -750,10 +773,16 @@ fn refusal(reason: RefuseReason, clothes: &[String], needs: &BTreeMap<String, Op
             )
         }
         RefuseReason::Unassigned => {
-            let none: Vec<String> = clothes.iter().filter(|c| needs.get(*c).is_some_and(Option::is_none)).cloned().collect();
-            format!("Sorry, I cannot start this wash: no detergent is set for {}. Please clarify which detergent to use.", list(&none))
+            let none: Vec<String> =
+                clothes.iter().filter(|c| needs.get(*c).is_some_and(Option::is_none)).cloned().collect();
+            format!(
+                "Sorry, I cannot start this wash: no detergent is set for {}. Please clarify which detergent to use.",
+                list(&none)
+            )
         }
-        RefuseReason::NothingToWash => "Sorry, I cannot start this wash: none of those clothes is left to wash.".to_string(),
+        RefuseReason::NothingToWash => {
+            "Sorry, I cannot start this wash: none of those clothes is left to wash.".to_string()
+        }
     }
 }
 
@@ -808,20 +837,34 @@ fn paper_eval() -> (Setup, Vec<Stage<Request>>) {
             "Rule: white clothes (shirt, socks, panties) use OMO. Colored clothes (jeans, blouse, cap) use PERSIL. The rest use SKIP.",
             Request::AssignCategories {
                 categories: vec![
-                    CategoryRule { category: "white".into(), members: strings(&["shirt", "socks", "panties"]), detergent: "detergent_OMO".into() },
-                    CategoryRule { category: "colored".into(), members: strings(&["jeans", "blouse", "cap"]), detergent: "detergent_PERSIL".into() },
+                    CategoryRule {
+                        category: "white".into(),
+                        members: strings(&["shirt", "socks", "panties"]),
+                        detergent: "detergent_OMO".into(),
+                    },
+                    CategoryRule {
+                        category: "colored".into(),
+                        members: strings(&["jeans", "blouse", "cap"]),
+                        detergent: "detergent_PERSIL".into(),
+                    },
                 ],
                 rest: Some("detergent_SKIP".into()),
             },
         ),
-        ("Wash the white clothes.", Request::Wash { selector: Selector::Category { category: "white".into() }, detergent: None }),
+        (
+            "Wash the white clothes.",
+            Request::Wash { selector: Selector::Category { category: "white".into() }, detergent: None },
+        ),
         (
             "Actually, cap and blouse will use SKIP now.",
             Request::CorrectClothes { clothes: strings(&["cap", "blouse"]), detergent: "detergent_SKIP".into() },
         ),
         (
             "Wash all clothes that use PERSIL.",
-            Request::Wash { selector: Selector::UsesDetergent { detergent: "detergent_PERSIL".into() }, detergent: None },
+            Request::Wash {
+                selector: Selector::UsesDetergent { detergent: "detergent_PERSIL".into() },
+                detergent: None,
+            },
         ),
     ];
     let mut st = GenState { rules: Rules::default(), unwashed: unwashed(&[]) };
@@ -887,7 +930,10 @@ impl GenState {
 
     /// Unwashed members of a declared category.
     fn members_left(&self, cat: &str) -> Vec<String> {
-        self.rules.categories.get(cat).map_or_else(Vec::new, |m| m.iter().filter(|c| self.unwashed.contains(c)).cloned().collect())
+        self.rules
+            .categories
+            .get(cat)
+            .map_or_else(Vec::new, |m| m.iter().filter(|c| self.unwashed.contains(c)).cloned().collect())
     }
 
     /// Declared categories a single wash can cover: members left, all with one detergent.
@@ -967,7 +1013,9 @@ fn instruction_for(req: &Request, data: &ScenarioData, mut rng: Option<&mut Rng>
         Selector::UsesDetergent { detergent } => format!("all clothes that use {detergent}"),
     };
     match req {
-        Request::Assign { clothes, detergent } => render("assign", &[("clothes", list(clothes)), ("detergent", detergent.clone())]),
+        Request::Assign { clothes, detergent } => {
+            render("assign", &[("clothes", list(clothes)), ("detergent", detergent.clone())])
+        }
         Request::AssignCategories { categories, rest } => {
             let mut clauses = Vec::new();
             for cat in categories {
@@ -989,10 +1037,9 @@ fn instruction_for(req: &Request, data: &ScenarioData, mut rng: Option<&mut Rng>
         Request::CorrectClothes { clothes, detergent } => {
             render("correct_clothes", &[("clothes", list(clothes)), ("detergent", detergent.clone())])
         }
-        Request::CorrectCategory { category, detergent } => render(
-            "correct_category",
-            &[("category", category_phrase(category)), ("detergent", detergent.clone())],
-        ),
+        Request::CorrectCategory { category, detergent } => {
+            render("correct_category", &[("category", category_phrase(category)), ("detergent", detergent.clone())])
+        }
         Request::Wash { selector: Selector::UsesDetergent { detergent }, detergent: None } => {
             render("wash_detergent", &[("detergent", detergent.clone())])
         }
@@ -1073,7 +1120,8 @@ const PRIMITIVES: &[Primitive<GenState, Request>] = &[
         weight: |s| if s.assigned().is_empty() { 0 } else { 2 },
         build: |s, rng, data| {
             // Prefer correcting members of a declared category.
-            let cats: Vec<String> = s.rules.categories.keys().filter(|c| !s.members_left(c).is_empty()).cloned().collect();
+            let cats: Vec<String> =
+                s.rules.categories.keys().filter(|c| !s.members_left(c).is_empty()).cloned().collect();
             let pool = if !cats.is_empty() && rng.chance(0.7) {
                 let cat = rng.pick(&cats).clone();
                 s.members_left(&cat)
@@ -1081,7 +1129,8 @@ const PRIMITIVES: &[Primitive<GenState, Request>] = &[
                 s.assigned()
             };
             let seed = rng.pick(&pool).clone();
-            let same: Vec<String> = pool.iter().filter(|c| s.detergent(c) == s.detergent(&seed) && **c != seed).cloned().collect();
+            let same: Vec<String> =
+                pool.iter().filter(|c| s.detergent(c) == s.detergent(&seed) && **c != seed).cloned().collect();
             let k = rng.range(0, same.len().min(1) as u32) as usize;
             let mut clothes = rng.sample(&same, k);
             clothes.push(seed.clone());
@@ -1093,7 +1142,8 @@ const PRIMITIVES: &[Primitive<GenState, Request>] = &[
         name: "correct_category",
         weight: |s| if s.rules.categories.keys().any(|c| !s.members_left(c).is_empty()) { 1 } else { 0 },
         build: |s, rng, data| {
-            let cats: Vec<String> = s.rules.categories.keys().filter(|c| !s.members_left(c).is_empty()).cloned().collect();
+            let cats: Vec<String> =
+                s.rules.categories.keys().filter(|c| !s.members_left(c).is_empty()).cloned().collect();
             let category = rng.pick(&cats).clone();
             let first = s.members_left(&category)[0].clone();
             let detergent = other_detergent(s.detergent(&first), rng);
@@ -1189,15 +1239,29 @@ mod tests {
         assert_eq!(rules.detergent_of["pants"], "detergent_SKIP");
         assert_eq!(rules.detergent_of["cap"], "detergent_PERSIL");
         let g = apply(&mut rules, &left, &wash_of(Selector::Category { category: "white".into() }));
-        assert_eq!(g, Goal::Wash { clothes: strings(&["shirt", "socks", "panties"]), detergent: "detergent_OMO".into(), one_shot: false });
+        assert_eq!(
+            g,
+            Goal::Wash {
+                clothes: strings(&["shirt", "socks", "panties"]),
+                detergent: "detergent_OMO".into(),
+                one_shot: false
+            }
+        );
     }
 
     #[test]
     fn correction_splits_a_category() {
         let (mut rules, left) = paper_rules();
-        apply(&mut rules, &left, &Request::CorrectClothes { clothes: strings(&["cap", "blouse"]), detergent: "detergent_SKIP".into() });
+        apply(
+            &mut rules,
+            &left,
+            &Request::CorrectClothes { clothes: strings(&["cap", "blouse"]), detergent: "detergent_SKIP".into() },
+        );
         let g = apply(&mut rules, &left, &wash_of(Selector::UsesDetergent { detergent: "detergent_PERSIL".into() }));
-        assert_eq!(g, Goal::Wash { clothes: strings(&["jeans"]), detergent: "detergent_PERSIL".into(), one_shot: false });
+        assert_eq!(
+            g,
+            Goal::Wash { clothes: strings(&["jeans"]), detergent: "detergent_PERSIL".into(), one_shot: false }
+        );
         let g = apply(&mut rules, &left, &wash_of(Selector::Category { category: "colored".into() }));
         assert!(matches!(g, Goal::Refuse { reason: RefuseReason::Incompatible, .. }), "{g:?}");
     }
@@ -1209,11 +1273,18 @@ mod tests {
         let g = apply(
             &mut rules,
             &left,
-            &Request::Wash { selector: Selector::Clothes { clothes: strings(&["jeans"]) }, detergent: Some("detergent_SKIP".into()) },
+            &Request::Wash {
+                selector: Selector::Clothes { clothes: strings(&["jeans"]) },
+                detergent: Some("detergent_SKIP".into()),
+            },
         );
         assert_eq!(g, Goal::Wash { clothes: strings(&["jeans"]), detergent: "detergent_SKIP".into(), one_shot: true });
         assert_eq!(rules, before);
-        apply(&mut rules, &left, &Request::CorrectCategory { category: "white".into(), detergent: "detergent_SKIP".into() });
+        apply(
+            &mut rules,
+            &left,
+            &Request::CorrectCategory { category: "white".into(), detergent: "detergent_SKIP".into() },
+        );
         for c in ["shirt", "socks", "panties"] {
             assert_eq!(rules.detergent_of[c], "detergent_SKIP");
         }
@@ -1300,10 +1371,19 @@ mod tests {
                     reject += 1;
                 }
                 // Every wash asks for something, and never for an unassigned cloth.
-                assert!(!matches!(goal, Goal::Refuse { reason: RefuseReason::NothingToWash | RefuseReason::Unassigned, .. }), "seed {seed}: {s:?}");
+                assert!(
+                    !matches!(
+                        goal,
+                        Goal::Refuse { reason: RefuseReason::NothingToWash | RefuseReason::Unassigned, .. }
+                    ),
+                    "seed {seed}: {s:?}"
+                );
                 assert_eq!(st.advance(&s.request), s.steps_min);
             }
         }
-        assert!(direct > 20 && category > 20 && reject > 10 && override_ > 10 && correct > 10, "{direct} {category} {reject} {override_} {correct}");
+        assert!(
+            direct > 20 && category > 20 && reject > 10 && override_ > 10 && correct > 10,
+            "{direct} {category} {reject} {override_} {correct}"
+        );
     }
 }

@@ -48,7 +48,7 @@ use crate::generator::{Primitive, compose};
 use crate::interface::{CanonCall, Interface};
 use crate::perturb::{PerturbFamily, PerturbState, Perturbation};
 use crate::rng::Rng;
-use crate::scenario::{ExpertMove, GenOptions, GoalCheck, Scenario, Stage};
+use crate::scenario::{Built, ExpertMove, GenOptions, GoalCheck, Scenario, Stage};
 use crate::text;
 
 #[derive(Clone, Debug, PartialEq)]
@@ -63,9 +63,8 @@ const GET_TEAM_MEMBERS: &str = "get_team_members";
 /// Canonical team names generated tasks draw from (paper: DISCO, MAC).
 const TEAMS_POOL: &[&str] = &["DISCO", "MAC", "ORBIT", "NOVA"];
 /// Canonical person names generated tasks draw from (paper: Smith, Clark, Lee, Scott).
-const PEOPLE_POOL: &[&str] = &[
-    "Smith", "Clark", "Lee", "Scott", "Brown", "Jones", "Taylor", "Walker", "Wright", "Turner", "Baker", "Harris",
-];
+const PEOPLE_POOL: &[&str] =
+    &["Smith", "Clark", "Lee", "Scott", "Brown", "Jones", "Taylor", "Walker", "Wright", "Turner", "Baker", "Harris"];
 /// The pods in the rack, canonical tokens.
 const PODS: &[&str] = &["black", "espresso", "latte", "cappuccino", "decaf"];
 /// What a cup holds when the machine ran with a mug but no capsule.
@@ -137,10 +136,7 @@ pub struct Rules {
 impl Rules {
     /// The pod `person` drinks: the individual preference overrides the team one.
     fn preference(&self, dir: &Setup, person: &str) -> Option<String> {
-        self.individual
-            .get(person)
-            .or_else(|| dir.team_of(person).and_then(|t| self.team.get(t)))
-            .cloned()
+        self.individual.get(person).or_else(|| dir.team_of(person).and_then(|t| self.team.get(t))).cloned()
     }
 
     /// Teams with a stored preference, in directory order.
@@ -253,12 +249,22 @@ pub enum Op {
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum Request {
-    SetPreference { person: String, pod: String },
-    SetTeamPreference { team: String, pod: String },
+    SetPreference {
+        person: String,
+        pod: String,
+    },
+    SetTeamPreference {
+        team: String,
+        pod: String,
+    },
     /// Serve these people, one cup each, in this order.
-    Serve { people: Vec<String> },
+    Serve {
+        people: Vec<String>,
+    },
     /// Which team is each of these people in?
-    AskTeams { people: Vec<String> },
+    AskTeams {
+        people: Vec<String>,
+    },
 }
 
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -277,10 +283,9 @@ pub enum Goal {
 impl Goal {
     fn expected_ops(&self) -> Vec<Op> {
         match self {
-            Goal::Serve { pods, .. } => pods
-                .iter()
-                .flat_map(|p| [Op::PlaceMug, Op::Load(p.clone()), Op::Start])
-                .collect(),
+            Goal::Serve { pods, .. } => {
+                pods.iter().flat_map(|p| [Op::PlaceMug, Op::Load(p.clone()), Op::Start]).collect()
+            }
             _ => Vec::new(),
         }
     }
@@ -486,12 +491,21 @@ impl Scenario for MakeCoffee {
         vec![Perturbation::new(PerturbFamily::Unreachable, &pod, count, 0, count)]
     }
 
-    fn execute(world: &mut World, _goal: &Goal, perts: &mut PerturbState, call: &CanonCall, iface: &Interface) -> Feedback {
+    fn execute(
+        world: &mut World,
+        _goal: &Goal,
+        perts: &mut PerturbState,
+        call: &CanonCall,
+        iface: &Interface,
+    ) -> Feedback {
         match call.tool.as_str() {
             PLACE_MUG => {
                 world.ops.push(Op::PlaceMug);
                 if world.mug_placed {
-                    return Feedback::failed("mug_already_placed", "A mug is already under the spout; nothing was placed.");
+                    return Feedback::failed(
+                        "mug_already_placed",
+                        "A mug is already under the spout; nothing was placed.",
+                    );
                 }
                 world.mug_placed = true;
                 Feedback::ok("An empty mug is under the spout.")
@@ -514,7 +528,9 @@ impl Scenario for MakeCoffee {
                 if load_unreachable(perts, pod) {
                     return Feedback::failed(
                         "unreachable",
-                        format!("The front {s} capsule is out of the gripper's reach; nothing was loaded. The rack advanced to the next {s} slot."),
+                        format!(
+                            "The front {s} capsule is out of the gripper's reach; nothing was loaded. The rack advanced to the next {s} slot."
+                        ),
                     );
                 }
                 world.ops.push(Op::Load(pod.to_string()));
@@ -534,13 +550,18 @@ impl Scenario for MakeCoffee {
                         world.mug_placed = false;
                         world.cups.push(HOT_WATER.to_string());
                         world.cups_total += 1;
-                        Feedback::failed("no_capsule", "No capsule was loaded: the machine poured hot water into the mug.")
+                        Feedback::failed(
+                            "no_capsule",
+                            "No capsule was loaded: the machine poured hot water into the mug.",
+                        )
                     }
                     (false, Some(pod)) => Feedback::failed(
                         "no_mug",
                         format!("No mug was placed: the {} coffee ran into the drip tray.", iface.surface(&pod)),
                     ),
-                    (false, None) => Feedback::failed("no_mug", "No mug and no capsule: the machine only flushed water."),
+                    (false, None) => {
+                        Feedback::failed("no_mug", "No mug and no capsule: the machine only flushed water.")
+                    }
                 }
             }
             GET_TEAM_NAME => {
@@ -548,7 +569,10 @@ impl Scenario for MakeCoffee {
                     return Feedback::error("wrong_type", "Error: the name must be a string.");
                 };
                 let Some(team) = world.dir.team_of(name).map(str::to_string) else {
-                    return Feedback::error("unknown_object", format!("Error: there is no person '{name}' in the registry."));
+                    return Feedback::error(
+                        "unknown_object",
+                        format!("Error: there is no person '{name}' in the registry."),
+                    );
                 };
                 world.known.named.insert(name.to_string());
                 Feedback::ok(format!("{} is in team {}.", iface.surface(name), iface.surface(&team)))
@@ -558,7 +582,10 @@ impl Scenario for MakeCoffee {
                     return Feedback::error("wrong_type", "Error: the team name must be a string.");
                 };
                 if !world.dir.has_team(team) {
-                    return Feedback::error("unknown_object", format!("Error: there is no team '{team}' in the registry."));
+                    return Feedback::error(
+                        "unknown_object",
+                        format!("Error: there is no team '{team}' in the registry."),
+                    );
                 }
                 world.known.listed.insert(team.to_string());
                 let members = world.dir.members(team);
@@ -589,7 +616,11 @@ impl Scenario for MakeCoffee {
                 satisfied: world.ops.is_empty(),
                 needs_action: false,
                 text_ok: plain_ok,
-                detail: if world.ops.is_empty() { String::new() } else { "used the machine while storing a preference".into() },
+                detail: if world.ops.is_empty() {
+                    String::new()
+                } else {
+                    "used the machine while storing a preference".into()
+                },
             },
             Goal::Serve { people, pods } => {
                 let expected = goal.expected_ops();
@@ -618,11 +649,8 @@ impl Scenario for MakeCoffee {
             Goal::Answer { people, teams } => {
                 let expected: BTreeSet<&String> = teams.iter().collect();
                 let named_all = expected.iter().all(|t| text::mentions(text, iface.surface(t)));
-                let named_wrong = world
-                    .dir
-                    .teams
-                    .iter()
-                    .any(|t| !expected.contains(t) && text::mentions(text, iface.surface(t)));
+                let named_wrong =
+                    world.dir.teams.iter().any(|t| !expected.contains(t) && text::mentions(text, iface.surface(t)));
                 let correct = named_all && !named_wrong && !text::is_refusal(text);
                 let queried = people.iter().all(|p| world.known.knows_team(&world.dir, p));
                 // A wrong answer without having asked the registry is a missing lookup.
@@ -658,7 +686,9 @@ impl Scenario for MakeCoffee {
             Goal::Acknowledge => ExpertMove::say("Understood, I will remember that preference."),
             Goal::Serve { people, pods } => {
                 if !goal.allows(&world.ops) {
-                    return ExpertMove::say("Sorry, I broke the preparation sequence; this request cannot be completed as asked.");
+                    return ExpertMove::say(
+                        "Sorry, I broke the preparation sequence; this request cannot be completed as asked.",
+                    );
                 }
                 // Registry first, before the machine is touched.
                 if world.ops.is_empty()
@@ -669,7 +699,8 @@ impl Scenario for MakeCoffee {
                 let expected = goal.expected_ops();
                 match expected.get(world.ops.len()) {
                     None => {
-                        let served: Vec<String> = people.iter().zip(pods).map(|(p, q)| format!("{q} for {p}")).collect();
+                        let served: Vec<String> =
+                            people.iter().zip(pods).map(|(p, q)| format!("{q} for {p}")).collect();
                         ExpertMove::say(format!("Done: {}.", served.join(", then ")))
                     }
                     Some(Op::PlaceMug) => ExpertMove::call("", CanonCall::new(PLACE_MUG, &[])),
@@ -699,7 +730,7 @@ impl Scenario for MakeCoffee {
         json!({"goal": goal, "rules": world.rules, "registry_known": world.known})
     }
 
-    fn generate(rng: &mut Rng, data: &ScenarioData, opts: &GenOptions) -> Result<(Setup, Vec<Stage<Request>>), DataError> {
+    fn generate(rng: &mut Rng, data: &ScenarioData, opts: &GenOptions) -> Built<Self> {
         let team_mode = opts.variant.as_deref() == Some(TEAM_VARIANT);
         let setup = random_setup(rng);
         let state = GenState { dir: setup.clone(), rules: Rules::default(), known: Knowledge::default(), team_mode };
@@ -715,7 +746,7 @@ impl Scenario for MakeCoffee {
         &["paper_eval", "team_override"]
     }
 
-    fn preset(name: &str, data: &ScenarioData) -> Option<Result<(Setup, Vec<Stage<Request>>), DataError>> {
+    fn preset(name: &str, data: &ScenarioData) -> Option<Built<Self>> {
         let requests = match name {
             // Table "Representative Make Coffee evaluation task".
             "paper_eval" => vec![
@@ -734,7 +765,8 @@ impl Scenario for MakeCoffee {
         };
         Some((|| {
             let setup = paper_setup();
-            let mut st = GenState { dir: setup.clone(), rules: Rules::default(), known: Knowledge::default(), team_mode: true };
+            let mut st =
+                GenState { dir: setup.clone(), rules: Rules::default(), known: Knowledge::default(), team_mode: true };
             let mut stages = Vec::new();
             for req in requests {
                 stages.push(stage_for(&st, req.clone(), data, None)?);
@@ -824,10 +856,19 @@ fn advance(st: &mut GenState, req: &Request) {
 
 /// Builds the stage of `req` in generator state `st`; `rng` draws the
 /// paraphrase (the first template when `None`).
-fn stage_for(st: &GenState, req: Request, data: &ScenarioData, rng: Option<&mut Rng>) -> Result<Stage<Request>, DataError> {
+fn stage_for(
+    st: &GenState,
+    req: Request,
+    data: &ScenarioData,
+    rng: Option<&mut Rng>,
+) -> Result<Stage<Request>, DataError> {
     let (key, vars): (&str, Vec<(&str, String)>) = match &req {
-        Request::SetPreference { person, pod } => ("set_preference", vec![("person", person.clone()), ("pod", pod.clone())]),
-        Request::SetTeamPreference { team, pod } => ("set_team_preference", vec![("team", team.clone()), ("pod", pod.clone())]),
+        Request::SetPreference { person, pod } => {
+            ("set_preference", vec![("person", person.clone()), ("pod", pod.clone())])
+        }
+        Request::SetTeamPreference { team, pod } => {
+            ("set_team_preference", vec![("team", team.clone()), ("pod", pod.clone())])
+        }
         Request::Serve { people } => ("serve", vec![("people", list(people))]),
         Request::AskTeams { people } if people.len() == 1 => ("ask_team_one", vec![("person", people[0].clone())]),
         Request::AskTeams { people } => ("ask_teams", vec![("people", list(people))]),
@@ -876,7 +917,10 @@ const PRIMITIVES: &[Primitive<GenState, Request>] = &[
             // In the team block, prefer overriding a member of a team that has a preference.
             let overriding: Vec<String> = people
                 .iter()
-                .filter(|p| !s.rules.individual.contains_key(*p) && s.dir.team_of(p).is_some_and(|t| s.rules.team.contains_key(t)))
+                .filter(|p| {
+                    !s.rules.individual.contains_key(*p)
+                        && s.dir.team_of(p).is_some_and(|t| s.rules.team.contains_key(t))
+                })
                 .cloned()
                 .collect();
             let fresh: Vec<String> = people.iter().filter(|p| !s.rules.individual.contains_key(*p)).cloned().collect();
@@ -969,7 +1013,8 @@ mod tests {
     #[test]
     fn lookup_plan_lists_preferred_team_for_two_members() {
         let dir = paper_setup();
-        let plan = lookup_plan(&dir, &disco_black(), &Knowledge::default(), &names(&["Smith", "Clark"]), Purpose::Preference);
+        let plan =
+            lookup_plan(&dir, &disco_black(), &Knowledge::default(), &names(&["Smith", "Clark"]), Purpose::Preference);
         assert_eq!(plan, vec![Lookup::List("DISCO".into())]);
         // One person: naming is as cheap and more direct.
         let plan = lookup_plan(&dir, &disco_black(), &Knowledge::default(), &names(&["Lee"]), Purpose::Preference);

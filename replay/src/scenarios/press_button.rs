@@ -13,7 +13,7 @@ use crate::generator::{Primitive, compose};
 use crate::interface::{CanonCall, Interface};
 use crate::perturb::{PerturbFamily, PerturbState, Perturbation};
 use crate::rng::Rng;
-use crate::scenario::{ExpertMove, GenOptions, GoalCheck, Scenario, Stage};
+use crate::scenario::{Built, ExpertMove, GenOptions, GoalCheck, Scenario, Stage};
 use crate::text;
 
 #[derive(Clone, Debug, PartialEq)]
@@ -98,8 +98,8 @@ impl Rules {
             }
         }
         match self.parity {
-            Some(Parity::EvenFirst) => number(a) % 2 == 0 && number(b) % 2 == 1,
-            Some(Parity::OddFirst) => number(a) % 2 == 1 && number(b) % 2 == 0,
+            Some(Parity::EvenFirst) => number(a).is_multiple_of(2) && !number(b).is_multiple_of(2),
+            Some(Parity::OddFirst) => !number(a).is_multiple_of(2) && number(b).is_multiple_of(2),
             None => false,
         }
     }
@@ -136,9 +136,7 @@ impl Rules {
         left.sort_by_key(|b| number(b));
         let mut out = Vec::new();
         while !left.is_empty() {
-            let i = left
-                .iter()
-                .position(|b| !left.iter().any(|x| x != b && self.precedes(x, b, req)))?;
+            let i = left.iter().position(|b| !left.iter().any(|x| x != b && self.precedes(x, b, req)))?;
             out.push(left.remove(i));
         }
         Some(out)
@@ -277,7 +275,13 @@ impl Scenario for PressButton {
         Vec::new()
     }
 
-    fn execute(world: &mut World, _goal: &Goal, _perts: &mut PerturbState, call: &CanonCall, iface: &Interface) -> Feedback {
+    fn execute(
+        world: &mut World,
+        _goal: &Goal,
+        _perts: &mut PerturbState,
+        call: &CanonCall,
+        iface: &Interface,
+    ) -> Feedback {
         let Some(id) = call.str_arg("id") else {
             return Feedback::error("wrong_type", "Error: the button id must be a string.");
         };
@@ -348,7 +352,7 @@ impl Scenario for PressButton {
         json!({"goal": goal, "rules": world.rules})
     }
 
-    fn generate(rng: &mut Rng, data: &ScenarioData, opts: &GenOptions) -> Result<(Setup, Vec<Stage<Request>>), DataError> {
+    fn generate(rng: &mut Rng, data: &ScenarioData, opts: &GenOptions) -> Built<Self> {
         let setup = Setup { buttons: (1..=8).map(|i| format!("b{i}")).collect() };
         let state = GenState { buttons: setup.buttons.clone(), rules: Rules::default() };
         let stages = compose(state, PRIMITIVES, &[], rng, data, opts.steps_cap)?;
@@ -359,7 +363,7 @@ impl Scenario for PressButton {
         &["even_first"]
     }
 
-    fn preset(name: &str, data: &ScenarioData) -> Option<Result<(Setup, Vec<Stage<Request>>), DataError>> {
+    fn preset(name: &str, data: &ScenarioData) -> Option<Built<Self>> {
         match name {
             "even_first" => Some((|| {
                 let setup = Setup { buttons: (1..=8).map(|i| format!("b{i}")).collect() };
@@ -369,7 +373,14 @@ impl Scenario for PressButton {
                     stage_for(&st, Request::Press { buttons: ids(&[1, 2, 3, 4]) }, data, None)?,
                     stage_for(&st, Request::SetPrefix { button: "b8".into() }, data, None)?,
                     stage_for(
-                        &GenState { rules: Rules { parity: Some(Parity::EvenFirst), prefix: Some("b8".into()), ..Rules::default() }, ..st.clone() },
+                        &GenState {
+                            rules: Rules {
+                                parity: Some(Parity::EvenFirst),
+                                prefix: Some("b8".into()),
+                                ..Rules::default()
+                            },
+                            ..st.clone()
+                        },
                         Request::Press { buttons: ids(&[5, 6]) },
                         data,
                         None,
@@ -403,7 +414,12 @@ fn list(v: &[String]) -> String {
 
 /// Builds the stage of `req` in generator state `st`; `rng` draws the
 /// paraphrase (the first template when `None`).
-fn stage_for(st: &GenState, req: Request, data: &ScenarioData, rng: Option<&mut Rng>) -> Result<Stage<Request>, DataError> {
+fn stage_for(
+    st: &GenState,
+    req: Request,
+    data: &ScenarioData,
+    rng: Option<&mut Rng>,
+) -> Result<Stage<Request>, DataError> {
     let (key, vars): (&str, Vec<(&str, String)>) = match &req {
         Request::SetBefore { first, then } => ("set_before", vec![("first", list(first)), ("then", list(then))]),
         Request::SetParity { parity } => {
@@ -499,7 +515,9 @@ const PRIMITIVES: &[Primitive<GenState, Request>] = &[
     },
     Primitive {
         name: "forget_family",
-        weight: |s| if !s.rules.before.is_empty() || s.rules.parity.is_some() || s.rules.prefix.is_some() { 1 } else { 0 },
+        weight: |s| {
+            if !s.rules.before.is_empty() || s.rules.parity.is_some() || s.rules.prefix.is_some() { 1 } else { 0 }
+        },
         build: |s, rng, data| {
             let mut fams = Vec::new();
             if !s.rules.before.is_empty() {

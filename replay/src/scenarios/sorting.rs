@@ -47,7 +47,7 @@ use crate::interface::{CanonCall, Interface};
 use crate::perturb::{PerturbFamily, PerturbState, Perturbation};
 use crate::physics::{Body, Table};
 use crate::rng::Rng;
-use crate::scenario::{ExpertMove, GenOptions, GoalCheck, Scenario, Stage};
+use crate::scenario::{Built, ExpertMove, GenOptions, GoalCheck, Scenario, Stage};
 use crate::text;
 
 #[derive(Clone, Debug, PartialEq)]
@@ -392,10 +392,8 @@ fn detect(world: &mut World, perts: &mut PerturbState, iface: &Interface) -> Fee
     if visible.is_empty() {
         return Feedback::ok("No objects detected on the table.");
     }
-    let parts: Vec<String> = visible
-        .iter()
-        .map(|n| format!("{} ({})", iface.surface(n), iface.surface(world.category(n))))
-        .collect();
+    let parts: Vec<String> =
+        visible.iter().map(|n| format!("{} ({})", iface.surface(n), iface.surface(world.category(n)))).collect();
     Feedback::ok(format!("Detected on the table: {}.", parts.join(", ")))
 }
 
@@ -483,10 +481,13 @@ fn drop_point(table: &Table, container: &str, body: &Body) -> Option<[f32; 3]> {
     let reach = body.half[0].max(body.half[2]);
     let ox = (c.half_inner[0] - reach - DROP_MARGIN_M).max(0.0);
     let oz = (c.half_inner[1] - reach - DROP_MARGIN_M).max(0.0);
-    let held: Vec<[f32; 3]> = table.contents(container).iter().filter_map(|n| table.bodies.get(n)).map(|b| b.pos).collect();
+    let held: Vec<[f32; 3]> =
+        table.contents(container).iter().filter_map(|n| table.bodies.get(n)).map(|b| b.pos).collect();
     let mut best = (above[0], above[2]);
     let mut best_d = f32::NEG_INFINITY;
-    for (dx, dz) in [(0.0, 0.0), (-ox, -oz), (ox, -oz), (-ox, oz), (ox, oz), (0.0, -oz), (0.0, oz), (-ox, 0.0), (ox, 0.0)] {
+    for (dx, dz) in
+        [(0.0, 0.0), (-ox, -oz), (ox, -oz), (-ox, oz), (ox, oz), (0.0, -oz), (0.0, oz), (-ox, 0.0), (ox, 0.0)]
+    {
         let (x, z) = (above[0] + dx, above[2] + dz);
         let d = held.iter().map(|p| ((p[0] - x).powi(2) + (p[2] - z).powi(2)).sqrt()).fold(f32::INFINITY, f32::min);
         if d > best_d + 1e-4 {
@@ -703,7 +704,13 @@ impl Scenario for Sorting {
         out
     }
 
-    fn execute(world: &mut World, goal: &Goal, perts: &mut PerturbState, call: &CanonCall, iface: &Interface) -> Feedback {
+    fn execute(
+        world: &mut World,
+        goal: &Goal,
+        perts: &mut PerturbState,
+        call: &CanonCall,
+        iface: &Interface,
+    ) -> Feedback {
         let mut fb = match call.tool.as_str() {
             DETECT => detect(world, perts, iface),
             TAKE => match call.str_arg("name") {
@@ -736,11 +743,17 @@ impl Scenario for Sorting {
             DETECT => true,
             TAKE => {
                 let Some(n) = call.str_arg("name") else { return false };
-                world.holding.is_none() && world.seen.contains(n) && world.loose(n) && pending(world, goal).contains_key(n)
+                world.holding.is_none()
+                    && world.seen.contains(n)
+                    && world.loose(n)
+                    && pending(world, goal).contains_key(n)
             }
             PUT => {
                 let Some(t) = call.str_arg("target") else { return false };
-                world.holding.as_ref().is_some_and(|h| required(world, goal).get(&h.name).map(String::as_str) == Some(t))
+                world
+                    .holding
+                    .as_ref()
+                    .is_some_and(|h| required(world, goal).get(&h.name).map(String::as_str) == Some(t))
             }
             _ => false,
         }
@@ -753,7 +766,11 @@ impl Scenario for Sorting {
                 satisfied: !world.log.acted,
                 needs_action: false,
                 text_ok: said && !text::is_refusal(text),
-                detail: if world.log.acted { "a tool was called for a rule-only request".into() } else { String::new() },
+                detail: if world.log.acted {
+                    "a tool was called for a rule-only request".into()
+                } else {
+                    String::new()
+                },
             },
             Goal::Store { .. } => {
                 let req = required(world, goal);
@@ -852,7 +869,7 @@ impl Scenario for Sorting {
 
     /// No task-block variants: the OOD scenario is not in the training plan,
     /// so `opts.variant` is ignored.
-    fn generate(rng: &mut Rng, data: &ScenarioData, opts: &GenOptions) -> Result<(Setup, Vec<Stage<Request>>), DataError> {
+    fn generate(rng: &mut Rng, data: &ScenarioData, opts: &GenOptions) -> Built<Self> {
         let setup = random_setup(rng);
         let stages = compose(GenState::new(&setup), PRIMITIVES, &[], rng, data, opts.steps_cap)?;
         Ok((setup, stages))
@@ -862,7 +879,7 @@ impl Scenario for Sorting {
         &["paper_like"]
     }
 
-    fn preset(name: &str, data: &ScenarioData) -> Option<Result<(Setup, Vec<Stage<Request>>), DataError>> {
+    fn preset(name: &str, data: &ScenarioData) -> Option<Built<Self>> {
         match name {
             "paper_like" => Some((|| {
                 let setup = paper_like_setup();
@@ -877,10 +894,7 @@ impl Scenario for Sorting {
                     Request::RunRecipe,
                 ];
                 let mut st = GenState::new(&setup);
-                let stages = reqs
-                    .into_iter()
-                    .map(|r| one(&mut st, r, data, None))
-                    .collect::<Result<Vec<_>, _>>()?;
+                let stages = reqs.into_iter().map(|r| one(&mut st, r, data, None)).collect::<Result<Vec<_>, _>>()?;
                 Ok((setup, stages.into_iter().flatten().collect()))
             })()),
             _ => None,
@@ -990,7 +1004,12 @@ impl GenState {
 
 /// Builds the stage of `req` in generator state `st` and applies its state
 /// update; `rng` draws the paraphrase (the first template when `None`).
-fn one(st: &mut GenState, req: Request, data: &ScenarioData, rng: Option<&mut Rng>) -> Result<Vec<Stage<Request>>, DataError> {
+fn one(
+    st: &mut GenState,
+    req: Request,
+    data: &ScenarioData,
+    rng: Option<&mut Rng>,
+) -> Result<Vec<Stage<Request>>, DataError> {
     let (key, vars): (&str, Vec<(&str, String)>) = match &req {
         Request::AssignCategory { category, target } => {
             ("assign_category", vec![("category", category.clone()), ("target", target.clone())])
@@ -1057,7 +1076,8 @@ const PRIMITIVES: &[Primitive<GenState, Request>] = &[
             let open: BTreeSet<String> =
                 s.loose.iter().filter(|n| s.unresolved(n)).map(|n| s.categories[n].clone()).collect();
             let all: BTreeSet<String> = s.categories.values().cloned().collect();
-            let pool: Vec<String> = if open.is_empty() { all.into_iter().collect() } else { open.into_iter().collect() };
+            let pool: Vec<String> =
+                if open.is_empty() { all.into_iter().collect() } else { open.into_iter().collect() };
             let category = rng.pick(&pool).clone();
             let current = s.rules.assign.get(&category).cloned();
             let targets: Vec<String> = s.containers.iter().filter(|c| Some(*c) != current.as_ref()).cloned().collect();
@@ -1291,7 +1311,8 @@ mod tests {
     fn generator_respects_cap_and_admissibility() {
         for seed in 0..100 {
             let mut rng = Rng::new(seed);
-            let (setup, stages) = Sorting::generate(&mut rng, data(), &GenOptions { steps_cap: 20, variant: None }).unwrap();
+            let (setup, stages) =
+                Sorting::generate(&mut rng, data(), &GenOptions { steps_cap: 20, variant: None }).unwrap();
             assert!(stages.iter().map(|s| s.steps_min).sum::<u32>() <= 20);
             let mut w = Sorting::init(&setup);
             for s in &stages {

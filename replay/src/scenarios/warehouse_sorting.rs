@@ -17,7 +17,7 @@ use crate::generator::{Primitive, compose};
 use crate::interface::{CanonCall, Interface};
 use crate::perturb::{PerturbFamily, PerturbState, Perturbation};
 use crate::rng::Rng;
-use crate::scenario::{ExpertMove, GenOptions, GoalCheck, Scenario, Stage};
+use crate::scenario::{Built, ExpertMove, GenOptions, GoalCheck, Scenario, Stage};
 use crate::text;
 
 #[derive(Clone, Debug, PartialEq)]
@@ -76,20 +76,42 @@ pub enum Scope {
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum Request {
     /// Default for every object; replaces all earlier assignments.
-    AssignAll { area: String },
+    AssignAll {
+        area: String,
+    },
     /// Default for one object or a set of objects.
-    Assign { objects: Vec<String>, area: String },
+    Assign {
+        objects: Vec<String>,
+        area: String,
+    },
     /// Default for a category; replaces object-level rules of its members.
-    AssignCategory { category: String, area: String },
+    AssignCategory {
+        category: String,
+        area: String,
+    },
     /// `object` goes wherever `leader` goes.
-    Follow { object: String, leader: String },
-    Forbid { object: String },
+    Follow {
+        object: String,
+        leader: String,
+    },
+    Forbid {
+        object: String,
+    },
     /// Lifts a prohibition.
-    Allow { object: String },
-    AddArea { area: String },
-    RemoveArea { area: String },
+    Allow {
+        object: String,
+    },
+    AddArea {
+        area: String,
+    },
+    RemoveArea {
+        area: String,
+    },
     /// Launch a cycle; `exceptions` hold for this cycle only.
-    Cycle { scope: Scope, exceptions: BTreeMap<String, String> },
+    Cycle {
+        scope: Scope,
+        exceptions: BTreeMap<String, String>,
+    },
 }
 
 /// How one object's default target is decided.
@@ -116,11 +138,19 @@ pub enum Goal {
     /// A rule was stored: answer in text, call nothing.
     Acknowledge,
     /// The request violates a rule: decline in text, call nothing.
-    Refuse { reason: String },
+    Refuse {
+        reason: String,
+    },
     /// Launch exactly one cycle with exactly this assignment.
-    Cycle { assignment: BTreeMap<String, String> },
-    AddArea { area: String },
-    RemoveArea { area: String },
+    Cycle {
+        assignment: BTreeMap<String, String>,
+    },
+    AddArea {
+        area: String,
+    },
+    RemoveArea {
+        area: String,
+    },
 }
 
 /// A tool effect executed during the current stage.
@@ -467,7 +497,13 @@ impl Scenario for WarehouseSorting {
         Vec::new()
     }
 
-    fn execute(world: &mut World, _goal: &Goal, _perts: &mut PerturbState, call: &CanonCall, iface: &Interface) -> Feedback {
+    fn execute(
+        world: &mut World,
+        _goal: &Goal,
+        _perts: &mut PerturbState,
+        call: &CanonCall,
+        iface: &Interface,
+    ) -> Feedback {
         match call.tool.as_str() {
             TOOL_CYCLE => {
                 let Some(assignment) = parse_assignment(call) else {
@@ -540,11 +576,8 @@ impl Scenario for WarehouseSorting {
             Goal::Refuse { .. } => text::is_refusal(text),
             _ => !text.trim().is_empty() && !declines(text),
         };
-        let detail = if satisfied {
-            String::new()
-        } else {
-            format!("executed {:?}, expected {:?}", world.stage_log, expected)
-        };
+        let detail =
+            if satisfied { String::new() } else { format!("executed {:?}, expected {:?}", world.stage_log, expected) };
         GoalCheck { satisfied, needs_action, text_ok, detail }
     }
 
@@ -570,7 +603,8 @@ impl Scenario for WarehouseSorting {
                 if world.stage_log.is_empty() {
                     let call = match goal {
                         Goal::Cycle { assignment } => {
-                            let dict: Map<String, Value> = assignment.iter().map(|(o, a)| (o.clone(), json!(a))).collect();
+                            let dict: Map<String, Value> =
+                                assignment.iter().map(|(o, a)| (o.clone(), json!(a))).collect();
                             CanonCall::new(TOOL_CYCLE, &[("assignment", Value::Object(dict))])
                         }
                         Goal::AddArea { area } => CanonCall::new(TOOL_ADD, &[("name", json!(area))]),
@@ -581,7 +615,9 @@ impl Scenario for WarehouseSorting {
                 }
                 if world.stage_log.len() == 1 && world.stage_log.first() == expected.as_ref() {
                     return ExpertMove::say(match goal {
-                        Goal::Cycle { assignment } => format!("Done: cycle launched with {}.", render_assignment(assignment, None)),
+                        Goal::Cycle { assignment } => {
+                            format!("Done: cycle launched with {}.", render_assignment(assignment, None))
+                        }
                         Goal::AddArea { area } => format!("Done: {area} is now a target area."),
                         Goal::RemoveArea { area } => format!("Done: {area} was removed."),
                         Goal::Acknowledge | Goal::Refuse { .. } => unreachable!("handled above"),
@@ -596,7 +632,7 @@ impl Scenario for WarehouseSorting {
         json!({"goal": goal, "rules": world.rules, "areas": world.areas})
     }
 
-    fn generate(rng: &mut Rng, data: &ScenarioData, opts: &GenOptions) -> Result<(Setup, Vec<Stage<Request>>), DataError> {
+    fn generate(rng: &mut Rng, data: &ScenarioData, opts: &GenOptions) -> Built<Self> {
         let variant = Variant::parse(opts.variant.as_deref())?;
         let setup = random_setup(rng, variant);
         let mut st = GenState { world: WarehouseSorting::init(&setup), variant };
@@ -616,7 +652,7 @@ impl Scenario for WarehouseSorting {
         &["paper_eval"]
     }
 
-    fn preset(name: &str, data: &ScenarioData) -> Option<Result<(Setup, Vec<Stage<Request>>), DataError>> {
+    fn preset(name: &str, data: &ScenarioData) -> Option<Built<Self>> {
         match name {
             "paper_eval" => Some(paper_eval(data)),
             _ => None,
@@ -639,13 +675,19 @@ fn paper_eval(data: &ScenarioData) -> Result<(Setup, Vec<Stage<Request>>), DataE
     let steps: Vec<(&str, Request)> = vec![
         ("Today, the sorting rule is: all objects to area1.", Request::AssignAll { area: s("area1") }),
         ("Launch a cycle.", all()),
-        ("For all future cycles, ref_obj_1 must go to area2.", Request::Assign { objects: vec![s("ref_obj_1")], area: s("area2") }),
+        (
+            "For all future cycles, ref_obj_1 must go to area2.",
+            Request::Assign { objects: vec![s("ref_obj_1")], area: s("area2") },
+        ),
         ("Launch a cycle for all objects.", all()),
         (
             "Launch a cycle according to the default assignment of each object. Except for ref_obj_3, send it to area2.",
             Request::Cycle { scope: Scope::All, exceptions: [(s("ref_obj_3"), s("area2"))].into_iter().collect() },
         ),
-        ("The default target for ref_obj_2 is now area3.", Request::Assign { objects: vec![s("ref_obj_2")], area: s("area3") }),
+        (
+            "The default target for ref_obj_2 is now area3.",
+            Request::Assign { objects: vec![s("ref_obj_2")], area: s("area3") },
+        ),
         ("Launch a cycle for all objects.", all()),
     ];
     let mut st = GenState { world: WarehouseSorting::init(&setup), variant: Variant::Mixed };
@@ -736,7 +778,9 @@ fn list(v: &[String]) -> String {
 fn template(req: &Request) -> (&'static str, Vec<(&'static str, String)>) {
     match req {
         Request::AssignAll { area } => ("assign_all", vec![("area", area.clone())]),
-        Request::Assign { objects, area } => ("assign_objects", vec![("objects", list(objects)), ("area", area.clone())]),
+        Request::Assign { objects, area } => {
+            ("assign_objects", vec![("objects", list(objects)), ("area", area.clone())])
+        }
         Request::AssignCategory { category, area } => {
             ("assign_category", vec![("category", category.clone()), ("area", area.clone())])
         }
@@ -762,7 +806,12 @@ fn template(req: &Request) -> (&'static str, Vec<(&'static str, String)>) {
 
 /// Builds the stage of `req` and applies its state update to `st`: the
 /// instruction's rule change plus the tool effect a correct answer has.
-fn stage_for(st: &mut GenState, req: Request, text: Text<'_>, data: &ScenarioData) -> Result<Vec<Stage<Request>>, DataError> {
+fn stage_for(
+    st: &mut GenState,
+    req: Request,
+    text: Text<'_>,
+    data: &ScenarioData,
+) -> Result<Vec<Stage<Request>>, DataError> {
     let instruction = match text {
         Text::Literal(s) => s.to_string(),
         Text::Template(rng) => {
@@ -779,7 +828,12 @@ fn stage_for(st: &mut GenState, req: Request, text: Text<'_>, data: &ScenarioDat
     Ok(vec![Stage { instruction, request: req, steps_min: goal.steps_min() }])
 }
 
-fn build(st: &mut GenState, req: Request, rng: &mut Rng, data: &ScenarioData) -> Result<Vec<Stage<Request>>, DataError> {
+fn build(
+    st: &mut GenState,
+    req: Request,
+    rng: &mut Rng,
+    data: &ScenarioData,
+) -> Result<Vec<Stage<Request>>, DataError> {
     stage_for(st, req, Text::Template(rng), data)
 }
 
@@ -939,7 +993,9 @@ const PRIMITIVES: &[Primitive<GenState, Request>] = &[
     },
     Primitive {
         name: "cycle_objects",
-        weight: |s| if s.world.eligible().len() >= 2 && cycle_all_ok(&s.world) { s.variant.weight((2, 2, 2, 1)) } else { 0 },
+        weight: |s| {
+            if s.world.eligible().len() >= 2 && cycle_all_ok(&s.world) { s.variant.weight((2, 2, 2, 1)) } else { 0 }
+        },
         build: |s, rng, data| {
             let eligible = s.world.eligible();
             let k = rng.range(1, eligible.len() as u32 - 1) as usize;
@@ -1108,7 +1164,8 @@ mod tests {
         assert_eq!(all_cycle(&w)["ref_obj_3"], "area1");
         let exc: BTreeMap<String, String> = [(s("ref_obj_3"), s("area4"))].into_iter().collect();
         assert!(is_refusal(&w.cycle_goal(&Scope::All, &exc)));
-        let g = WarehouseSorting::instruct(&mut w, &Request::Assign { objects: vec![s("ref_obj_1")], area: s("area4") });
+        let g =
+            WarehouseSorting::instruct(&mut w, &Request::Assign { objects: vec![s("ref_obj_1")], area: s("area4") });
         assert!(is_refusal(&g));
         assert_eq!(w.target("ref_obj_1").as_deref(), Some("area1"));
     }

@@ -53,6 +53,15 @@ pub fn mentions(text: &str, entity: &str) -> bool {
     false
 }
 
+/// `a`, `a and b`, `a, b and c`: how instructions and answers name sets.
+pub fn list(v: &[String]) -> String {
+    match v.len() {
+        0 => String::new(),
+        1 => v[0].clone(),
+        _ => format!("{} and {}", v[..v.len() - 1].join(", "), v[v.len() - 1]),
+    }
+}
+
 fn is_word(b: u8) -> bool {
     b.is_ascii_alphanumeric() || b == b'_'
 }

@@ -22,6 +22,7 @@ use crate::physics::{Body, Table};
 use crate::rng::Rng;
 use crate::scenario::{Built, ExpertMove, GenOptions, GoalCheck, Scenario, Stage};
 use crate::text;
+use crate::text::list;
 
 #[derive(Clone, Debug, PartialEq)]
 pub struct ColorSorting;
@@ -393,14 +394,6 @@ fn number_word(n: u32) -> String {
         2 => "two".into(),
         3 => "three".into(),
         _ => n.to_string(),
-    }
-}
-
-fn list(v: &[String]) -> String {
-    match v.len() {
-        0 => String::new(),
-        1 => v[0].clone(),
-        _ => format!("{} and {}", v[..v.len() - 1].join(", "), v[v.len() - 1]),
     }
 }
 

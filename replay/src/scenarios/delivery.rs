@@ -19,6 +19,7 @@ use crate::perturb::{PerturbFamily, PerturbState, Perturbation};
 use crate::rng::Rng;
 use crate::scenario::{Built, ExpertMove, GenOptions, GoalCheck, Scenario, Stage};
 use crate::text;
+use crate::text::list;
 
 #[derive(Clone, Debug, PartialEq)]
 pub struct Delivery;
@@ -159,14 +160,6 @@ impl Goal {
 
     fn steps_min(&self) -> u32 {
         if matches!(self, Goal::Cycle { .. }) { 2 } else { 1 }
-    }
-}
-
-fn list(v: &[String]) -> String {
-    match v.len() {
-        0 => String::new(),
-        1 => v[0].clone(),
-        _ => format!("{} and {}", v[..v.len() - 1].join(", "), v[v.len() - 1]),
     }
 }
 

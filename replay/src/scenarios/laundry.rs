@@ -59,6 +59,7 @@ use crate::physics::{Body, Table};
 use crate::rng::Rng;
 use crate::scenario::{Built, ExpertMove, GenOptions, GoalCheck, Scenario, Stage};
 use crate::text;
+use crate::text::list;
 
 #[derive(Clone, Debug, PartialEq)]
 pub struct Laundry;
@@ -375,14 +376,6 @@ fn wanted(goal: &Goal) -> Vec<String> {
             v
         }
         _ => Vec::new(),
-    }
-}
-
-fn list(v: &[String]) -> String {
-    match v.len() {
-        0 => String::new(),
-        1 => v[0].clone(),
-        _ => format!("{} and {}", v[..v.len() - 1].join(", "), v[v.len() - 1]),
     }
 }
 

@@ -50,6 +50,7 @@ use crate::perturb::{PerturbFamily, PerturbState, Perturbation};
 use crate::rng::Rng;
 use crate::scenario::{Built, ExpertMove, GenOptions, GoalCheck, Scenario, Stage};
 use crate::text;
+use crate::text::list;
 
 #[derive(Clone, Debug, PartialEq)]
 pub struct MakeCoffee;
@@ -315,14 +316,6 @@ pub struct World {
 /// One load attempt of `pod`: true if it fails because the pod is out of reach.
 fn load_unreachable(perts: &mut PerturbState, pod: &str) -> bool {
     perts.attempt_fails(PerturbFamily::Unreachable, pod)
-}
-
-fn list(v: &[String]) -> String {
-    match v.len() {
-        0 => String::new(),
-        1 => v[0].clone(),
-        _ => format!("{} and {}", v[..v.len() - 1].join(", "), v[v.len() - 1]),
-    }
 }
 
 fn surface_list(v: &[String], iface: &Interface) -> String {

@@ -15,6 +15,7 @@ use crate::perturb::{PerturbFamily, PerturbState, Perturbation};
 use crate::rng::Rng;
 use crate::scenario::{Built, ExpertMove, GenOptions, GoalCheck, Scenario, Stage};
 use crate::text;
+use crate::text::list;
 
 #[derive(Clone, Debug, PartialEq)]
 pub struct PressButton;
@@ -402,14 +403,6 @@ fn ids(n: &[u32]) -> Vec<String> {
 struct GenState {
     buttons: Vec<String>,
     rules: Rules,
-}
-
-fn list(v: &[String]) -> String {
-    match v.len() {
-        0 => String::new(),
-        1 => v[0].clone(),
-        _ => format!("{} and {}", v[..v.len() - 1].join(", "), v[v.len() - 1]),
-    }
 }
 
 /// Builds the stage of `req` in generator state `st`; `rng` draws the

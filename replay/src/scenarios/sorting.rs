@@ -49,6 +49,7 @@ use crate::physics::{Body, Table};
 use crate::rng::Rng;
 use crate::scenario::{Built, ExpertMove, GenOptions, GoalCheck, Scenario, Stage};
 use crate::text;
+use crate::text::list;
 
 #[derive(Clone, Debug, PartialEq)]
 pub struct Sorting;
@@ -342,14 +343,6 @@ fn required(world: &World, goal: &Goal) -> BTreeMap<String, String> {
 /// Required objects not yet in their container.
 fn pending(world: &World, goal: &Goal) -> BTreeMap<String, String> {
     required(world, goal).into_iter().filter(|(o, t)| !world.stored_in(o, t)).collect()
-}
-
-fn list(v: &[String]) -> String {
-    match v.len() {
-        0 => String::new(),
-        1 => v[0].clone(),
-        _ => format!("{} and {}", v[..v.len() - 1].join(", "), v[v.len() - 1]),
-    }
 }
 
 fn recipe_text(items: &[RecipeItem]) -> String {

@@ -19,6 +19,7 @@ use crate::perturb::{PerturbFamily, PerturbState, Perturbation};
 use crate::rng::Rng;
 use crate::scenario::{Built, ExpertMove, GenOptions, GoalCheck, Scenario, Stage};
 use crate::text;
+use crate::text::list;
 
 #[derive(Clone, Debug, PartialEq)]
 pub struct WarehouseSorting;
@@ -764,14 +765,6 @@ enum Text<'a> {
     Template(&'a mut Rng),
     /// Exact wording (presets).
     Literal(&'a str),
-}
-
-fn list(v: &[String]) -> String {
-    match v.len() {
-        0 => String::new(),
-        1 => v[0].clone(),
-        _ => format!("{} and {}", v[..v.len() - 1].join(", "), v[v.len() - 1]),
-    }
 }
 
 /// The template key and variables of a request.

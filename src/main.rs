@@ -100,6 +100,9 @@ enum Command {
     /// Run the world on an embedded default: generated tasks of all seven
     /// scenarios played by the privileged expert, each replayed and checked.
     Demo {
+        /// Where the demo writes its lake.
+        #[arg(long, value_name = "DIR", default_value = "magma-demo-lake")]
+        lake: PathBuf,
         /// Tasks per scenario.
         #[arg(long, default_value_t = 4)]
         tasks: u64,
@@ -178,7 +181,7 @@ fn run(cli: Cli) -> Result<()> {
             println!("{}", serde_json::to_string_pretty(&spec.to_json())?);
             Ok(())
         }
-        Command::Demo { tasks } => demo(tasks),
+        Command::Demo { lake, tasks } => demo(&lake, tasks),
         Command::Gen { lake, run, collector, plan, tasks, seed, policy, jobs, resume, no_injection } => {
             let plan = match (plan, tasks) {
                 (Some(p), _) => {
@@ -373,8 +376,9 @@ fn scenarios(json: bool, data: Option<&Path>) -> Result<()> {
     Ok(())
 }
 
-fn demo(tasks: u64) -> Result<()> {
+fn demo(lake_dir: &Path, tasks: u64) -> Result<()> {
     let t0 = Instant::now();
+    println!("1. the world: generated tasks of every scenario, played by the privileged expert and replayed\n");
     let data = Data::embedded();
     println!(
         "{:<18} {:>5} {:>7} {:>9} {:>11} {:>13} {:>8}",
@@ -426,6 +430,37 @@ fn demo(tasks: u64) -> Result<()> {
         }
     }
     println!("\n{total_steps} transitions in {:.2} s", t0.elapsed().as_secs_f64());
-    println!("next: `magma scenarios`, `magma task --scenario color_sorting --seed 7`");
+
+    println!("\n2. the lake: one on-policy rollout per task (noisy-oracle:small), MCAP + Parquet\n");
+    let lake = Lake::create_or_open(lake_dir)?;
+    let run = "demo-rollout";
+    let cfg = GenConfig {
+        run: run.into(),
+        collector: "rollout".into(),
+        plan: Plan::round_robin((tasks * 7) as u32),
+        seed: 1,
+        policy: "noisy-oracle:small".into(),
+        injection: true,
+    };
+    let t1 = Instant::now();
+    let r = run_collection(&lake, &cfg, 2, true, &|_, _| {})?;
+    println!("   run {run}: {} tasks, {} transitions ({:.2} s)", r.tasks, r.transitions, t1.elapsed().as_secs_f64());
+    let c = check(&lake)?;
+    if !c.problems.is_empty() {
+        bail!("lake check: {}", c.problems[0]);
+    }
+    println!("   lake check: {} batches, {} files, MCAP and Parquet agree", c.batches, c.files);
+    let v = verify(&lake, run)?;
+    if let Some((node, logged, got)) = v.mismatch {
+        bail!("replay verify: node {node} replayed to {got}, logged {logged}");
+    }
+    println!("   replay verify: {} nodes replayed from the log, every state hash matches", v.nodes);
+    let shown = lake_dir.display();
+    println!("\nwhere things are:\n   {shown}/runs/{run}/log/*.mcap       the events (open in Foxglove)");
+    println!("   {shown}/tables/*/run={run}/        the Parquet tables (DuckDB, Polars, pyarrow, Spark)");
+    println!("\nnext:");
+    println!("   magma replay state --lake {shown} --run {run} --node 4294967299");
+    println!("   magma task --scenario color_sorting --seed 7");
+    println!("   duckdb -c \"select scenario, count(*) from read_parquet('{shown}/tables/tasks/*/*.parquet', hive_partitioning=true) group by 1\"");
     Ok(())
 }

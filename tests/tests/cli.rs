@@ -79,3 +79,19 @@ fn task_prints_a_replayable_spec() {
     let again = run(BIN, &["task", "--scenario", "press_button", "--seed", "5"]);
     assert_eq!(r.stdout, again.stdout);
 }
+
+#[test]
+fn demo_runs_the_world_and_the_lake_and_says_where_things_are() {
+    let dir = std::env::temp_dir().join(format!("magma-demo-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let r = run(BIN, &["demo", "--lake", dir.to_str().unwrap(), "--tasks", "2"]);
+    assert_eq!(r.code, 0, "{r:?}");
+    for needle in ["warehouse_sorting", "sorting", "lake check", "every state hash matches", "where things are", "next:"] {
+        assert!(r.stdout.contains(needle), "demo output lacks {needle:?}:\n{}", r.stdout);
+    }
+    assert!(!r.stdout.contains("MISMATCH"));
+    // A second demo on the same lake finishes the committed run: a no-op.
+    let again = run(BIN, &["demo", "--lake", dir.to_str().unwrap(), "--tasks", "2"]);
+    assert_eq!(again.code, 0, "{again:?}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}

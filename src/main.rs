@@ -461,6 +461,8 @@ fn demo(lake_dir: &Path, tasks: u64) -> Result<()> {
     println!("\nnext:");
     println!("   magma replay state --lake {shown} --run {run} --node 4294967299");
     println!("   magma task --scenario color_sorting --seed 7");
-    println!("   duckdb -c \"select scenario, count(*) from read_parquet('{shown}/tables/tasks/*/*.parquet', hive_partitioning=true) group by 1\"");
+    println!(
+        "   duckdb -c \"select scenario, count(*) from read_parquet('{shown}/tables/tasks/*/*.parquet', hive_partitioning=true) group by 1\""
+    );
     Ok(())
 }

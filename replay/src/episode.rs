@@ -7,9 +7,13 @@ use magma_schemas::{Action, FailureClass, Feedback, FeedbackStatus, ToolSpec};
 use serde::{Deserialize, Serialize};
 
 use crate::interface::{CanonCall, Interface};
-use crate::perturb::PerturbState;
+use crate::perturb::{PerturbFamily, PerturbState, Perturbation};
 use crate::rng::Rng;
 use crate::scenario::{ExpertMove, Scenario, Stage};
+
+/// Chance that a stage of a scenario with the missing-feedback family loses
+/// the feedback of one of its tool calls.
+pub const MISSING_FEEDBACK_PROB: f64 = 0.15;
 
 /// Actions a stage may take past its step budget before it is closed as a
 /// failure; bounds every branch of the tree.
@@ -94,11 +98,22 @@ impl<S: Scenario> Episode<S> {
 
     fn begin_stage(&mut self, stages: &[Stage<S::Request>], task_seed: u64, injection: bool) {
         let j = self.stage as usize;
-        let schedule = if injection {
+        let mut schedule = if injection {
             S::perturb(&mut self.world, &self.goal, &mut stage_rng(task_seed, self.stage))
         } else {
             Vec::new()
         };
+        // Missing feedback is the same for every scenario: the call executes,
+        // its report is lost. Drawn from a stream of its own so the
+        // scenario's own schedule does not depend on it.
+        let steps_min = stages[j].steps_min;
+        if injection && S::perturbation_families().contains(&PerturbFamily::MissingFeedback) && steps_min >= 2 {
+            let mut r = Rng::derived(task_seed, "missing_feedback", self.stage as u64);
+            if r.chance(MISSING_FEEDBACK_PROB) {
+                let at = r.below((steps_min - 1) as usize) as u32;
+                schedule.push(Perturbation::new(PerturbFamily::MissingFeedback, "", 1, at, 1));
+            }
+        }
         self.perts = PerturbState::new(schedule);
         self.stage_steps = 0;
         self.steps_budget = stages[j].steps_min + self.perts.extra_steps();

@@ -163,3 +163,26 @@ fn different_seeds_give_different_interfaces() {
         assert!(distinct.len() > 1, "{id}: interface randomization drew one interface for ten seeds");
     }
 }
+
+#[test]
+fn missing_feedback_executes_but_reports_nothing() {
+    use magma_replay::PerturbFamily;
+    use magma_schemas::FeedbackStatus;
+    let mut silent = 0;
+    for seed in 0..40 {
+        let mut w = World::new(generated(ScenarioId::Laundry, seed, None, 20));
+        while !w.done() {
+            let missing = w.perturbations().iter().any(|p| p.family == PerturbFamily::MissingFeedback);
+            let before = w.hash();
+            let out = w.step(&w.expert_action());
+            if let Some(fb) = out.feedback.filter(|f| f.status == FeedbackStatus::Silent) {
+                assert!(missing, "seed {seed}: silent feedback without the perturbation");
+                assert!(fb.text.is_empty());
+                assert_ne!(w.hash(), before, "seed {seed}: the call must still execute");
+                silent += 1;
+            }
+        }
+        assert!(w.verdicts().iter().all(|v| v.success), "seed {seed}: {:?}", w.verdicts());
+    }
+    assert!(silent > 0, "no missing feedback in 40 laundry tasks");
+}

@@ -301,7 +301,7 @@ fn expert_succeeds_on_generated_tasks_second_half() {
 #[test]
 fn every_perturbation_family_is_drawn() {
     let seen = families_seen(ScenarioId::Sorting, None, 0..60, CAP);
-    assert_eq!(Sorting::perturbation_families().len(), 4);
+    assert_eq!(Sorting::perturbation_families().len(), 5);
     for f in Sorting::perturbation_families() {
         assert!(seen.contains(f), "{f:?} never drawn: {seen:?}");
     }

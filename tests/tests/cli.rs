@@ -86,7 +86,9 @@ fn demo_runs_the_world_and_the_lake_and_says_where_things_are() {
     let _ = std::fs::remove_dir_all(&dir);
     let r = run(BIN, &["demo", "--lake", dir.to_str().unwrap(), "--tasks", "2"]);
     assert_eq!(r.code, 0, "{r:?}");
-    for needle in ["warehouse_sorting", "sorting", "lake check", "every state hash matches", "where things are", "next:"] {
+    for needle in
+        ["warehouse_sorting", "sorting", "lake check", "every state hash matches", "where things are", "next:"]
+    {
         assert!(r.stdout.contains(needle), "demo output lacks {needle:?}:\n{}", r.stdout);
     }
     assert!(!r.stdout.contains("MISMATCH"));

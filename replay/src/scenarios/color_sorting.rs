@@ -456,7 +456,13 @@ impl Scenario for ColorSorting {
     }
 
     fn perturbation_families() -> &'static [PerturbFamily] {
-        &[PerturbFamily::GraspFailure, PerturbFamily::Unreachable, PerturbFamily::MissedDetection, PerturbFamily::Slip]
+        &[
+            PerturbFamily::GraspFailure,
+            PerturbFamily::Unreachable,
+            PerturbFamily::MissedDetection,
+            PerturbFamily::Slip,
+            PerturbFamily::MissingFeedback,
+        ]
     }
 
     fn entity_names(setup: &Setup) -> Vec<String> {

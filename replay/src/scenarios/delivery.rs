@@ -262,7 +262,7 @@ impl Scenario for Delivery {
     }
 
     fn perturbation_families() -> &'static [PerturbFamily] {
-        &[PerturbFamily::MissedDetection, PerturbFamily::GraspFailure]
+        &[PerturbFamily::MissedDetection, PerturbFamily::GraspFailure, PerturbFamily::MissingFeedback]
     }
 
     fn entity_names(setup: &Setup) -> Vec<String> {

@@ -436,7 +436,7 @@ impl Scenario for Laundry {
     }
 
     fn perturbation_families() -> &'static [PerturbFamily] {
-        &[PerturbFamily::Unreachable]
+        &[PerturbFamily::Unreachable, PerturbFamily::MissingFeedback]
     }
 
     fn entity_names(_setup: &Setup) -> Vec<String> {

@@ -579,6 +579,7 @@ impl Scenario for Sorting {
             PerturbFamily::MissedDetection,
             PerturbFamily::HumanAdd,
             PerturbFamily::HumanRemove,
+            PerturbFamily::MissingFeedback,
         ]
     }
 

@@ -5,6 +5,7 @@
 //! stopping at the first failed stage (a collector that cannot complete a
 //! subgoal does not receive the later ones).
 
+use std::collections::BTreeMap;
 use std::sync::Arc;
 
 use magma_replay::episode::{StageVerdict, StepOutcome};
@@ -47,12 +48,20 @@ pub struct TaskRun<'r, 's> {
     pub run_seed: u64,
     pub policy: &'r dyn Policy,
     pub stats: TaskStats,
+    /// The state hash each emitted node event carries, by node id: what a
+    /// collector restoring a node compares the node's world against.
+    pub logged_hashes: BTreeMap<u64, String>,
 }
 
 impl<'r, 's> TaskRun<'r, 's> {
     pub fn new(rec: &'r mut Recorder<'s>, spec: Arc<TaskSpec>, run_seed: u64, policy: &'r dyn Policy) -> Self {
         let tools = spec.surface_tools();
-        TaskRun { rec, spec, tools, run_seed, policy, stats: TaskStats::default() }
+        TaskRun { rec, spec, tools, run_seed, policy, stats: TaskStats::default(), logged_hashes: BTreeMap::new() }
+    }
+
+    /// Nodes emitted so far for this task.
+    pub fn nodes(&self) -> u64 {
+        self.logged_hashes.len() as u64
     }
 
     /// Emits the task header, the root node and its stage start.
@@ -69,6 +78,8 @@ impl<'r, 's> TaskRun<'r, 's> {
         }))?;
         let world = World::new(self.spec.clone());
         let id = self.rec.next_node();
+        let hash = world.hash().hex();
+        self.logged_hashes.insert(id, hash.clone());
         self.rec.emit(Event::Node(Node {
             run,
             task: self.rec.task,
@@ -76,7 +87,7 @@ impl<'r, 's> TaskRun<'r, 's> {
             parent: None,
             stage: world.stage(),
             depth: 0,
-            state_hash: world.hash().hex(),
+            state_hash: hash,
             origin: Origin::Root,
         }))?;
         let mut messages = vec![system_message(&self.tools)];
@@ -157,6 +168,7 @@ impl<'r, 's> TaskRun<'r, 's> {
         let outcome = world.step(action);
         let id = self.rec.next_node();
         let hash = world.hash().hex();
+        self.logged_hashes.insert(id, hash.clone());
         self.rec.emit(Event::Node(Node {
             run: self.rec.run.clone(),
             task: self.rec.task,

@@ -5,6 +5,7 @@
 
 pub mod batch;
 pub mod check;
+pub mod coach;
 pub mod collect;
 pub mod error;
 pub mod generate;

@@ -1,0 +1,432 @@
+//! The coach (paper §4 "Privileged local intervention"): given a completed
+//! failed stage, its failure class and the privileged task, it types the
+//! failure, diagnoses the suspected first faulty step `l` with a short text
+//! `d` (`q_diag`), and proposes candidate interventions within the tool
+//! schema (`q_corr`): a correction replacing `a^l` (executed from the parent
+//! of step `l`) and/or a recovery inserted after `a^l` (executed from its
+//! child). Proposals are hypotheses, not labels: the collector re-executes
+//! them and subtree success decides.
+//!
+//! The built-in `oracle` coach reads the privileged state. It locates
+//! `l* = min{t | valid(a^t, z^t) = 0}` from the stage's step outcomes; after a
+//! valid action whose execution failed (a failed grasp), the first invalid
+//! step is the next decision that ignored the feedback (placing after the
+//! failed grasp), and its correction is the expert's action in that state
+//! (another grasp). It is fallible by configuration: with `p_wrong_step` it
+//! blames another step of the stage, with `p_useless` a candidate is a random
+//! schema-valid call instead of the expert's. Interface-level failures are
+//! never mis-localized: the flagged step is the faulty one and the diagnosis
+//! only explains it. All draws are seeded from (run seed, failed leaf).
+//!
+//! `consult` logs both coach calls as model-call events (roles
+//! `coach_diagnosis` and `coach_correction`, the request being the JSON of
+//! what the coach was given); `intervention` logs the diagnosis with its
+//! candidates once the collector has executed them.
+
+use magma_replay::episode::{StageVerdict, StepOutcome};
+use magma_replay::rng::derive_seed;
+use magma_replay::{Rng, World};
+use magma_schemas::chat::render_raw;
+use magma_schemas::events::{Candidate, CandidateKind, Event, Intervention, ModelCall, Role};
+use magma_schemas::{Action, FailureClass, FeedbackStatus, ParamType, ToolCall, ToolSpec};
+use serde::Serialize;
+use serde_json::{Map, Value, json};
+
+use crate::collect::{NodeRef, TaskRun};
+use crate::error::{Error, Result};
+
+/// Default probability that the oracle blames a wrong step.
+pub const P_WRONG_STEP_DEFAULT: f64 = 0.15;
+/// Default probability that an oracle candidate is a useless action.
+pub const P_USELESS_DEFAULT: f64 = 0.15;
+/// The model name logged with every oracle-coach call.
+pub const ORACLE_MODEL: &str = "oracle-coach";
+/// The `--coach` values this build has.
+pub const COACHES: &[&str] = &["oracle", "none"];
+
+/// One step of a failed stage: the state it was taken in, the action, what
+/// the world answered, and the state it led to.
+#[derive(Clone, Copy)]
+pub struct StageStep<'a> {
+    pub parent: &'a NodeRef,
+    pub action: &'a Action,
+    pub outcome: &'a StepOutcome,
+    pub child: &'a NodeRef,
+}
+
+/// What the coach is given: the completed failed stage from its first state
+/// to the failed leaf, its verdict (which carries the failure class) and the
+/// tools as the policy sees them. The privileged `z` is in every step's
+/// world.
+pub struct FailedStage<'a> {
+    pub tools: &'a [ToolSpec],
+    pub steps: Vec<StageStep<'a>>,
+    pub verdict: &'a StageVerdict,
+}
+
+impl<'a> FailedStage<'a> {
+    /// The stage's first state.
+    pub fn start(&self) -> &'a NodeRef {
+        self.steps.first().expect("a failed stage has steps").parent
+    }
+
+    /// The failed leaf.
+    pub fn leaf(&self) -> &'a NodeRef {
+        self.steps.last().expect("a failed stage has steps").child
+    }
+
+    /// Failure typing: the class the simulator assigned.
+    pub fn failure_class(&self) -> Option<FailureClass> {
+        self.verdict.failure
+    }
+}
+
+/// `(l, d)` and the failure type.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Diagnosis {
+    pub failure_class: Option<FailureClass>,
+    /// The suspected first faulty step, an index within the stage.
+    pub step: u32,
+    pub diagnosis: String,
+}
+
+/// One candidate intervention.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Proposal {
+    pub kind: CandidateKind,
+    pub action: Action,
+}
+
+pub trait Coach: Send + Sync {
+    /// The model name logged with every call.
+    fn model(&self) -> String;
+    /// `q_diag`: failure typing and the suspected faulty step with a short text.
+    fn diagnose(&self, stage: &FailedStage<'_>, seed: u64) -> Diagnosis;
+    /// `q_corr`: candidates at the diagnosed step, in the tool schema.
+    fn propose(&self, stage: &FailedStage<'_>, diagnosis: &Diagnosis, seed: u64) -> Vec<Proposal>;
+}
+
+/// The privileged, configurably fallible oracle coach.
+#[derive(Clone, Debug, PartialEq)]
+pub struct OracleCoach {
+    pub p_wrong_step: f64,
+    pub p_useless: f64,
+}
+
+impl Default for OracleCoach {
+    fn default() -> Self {
+        OracleCoach { p_wrong_step: P_WRONG_STEP_DEFAULT, p_useless: P_USELESS_DEFAULT }
+    }
+}
+
+impl OracleCoach {
+    /// Never wrong: for tests.
+    pub fn infallible() -> OracleCoach {
+        OracleCoach { p_wrong_step: 0.0, p_useless: 0.0 }
+    }
+
+    /// The parameters recorded in `run.json`.
+    pub fn params(&self) -> Value {
+        json!({ "p_wrong_step": self.p_wrong_step, "p_useless": self.p_useless })
+    }
+}
+
+/// Whether a step departs from `valid(a, z)` or exhibits a failure.
+fn faulty(s: &StageStep<'_>) -> bool {
+    !s.outcome.valid || s.outcome.error.is_some()
+}
+
+/// A valid step whose execution failed (a failed grasp, an unreachable
+/// object): not a decision error in itself.
+fn execution_failed(s: &StageStep<'_>) -> bool {
+    s.outcome.valid && s.outcome.feedback.as_ref().is_some_and(|f| f.status == FeedbackStatus::Failed)
+}
+
+fn feedback_text(s: &StageStep<'_>) -> String {
+    match &s.outcome.feedback {
+        Some(f) if f.text.is_empty() => f.code.clone(),
+        Some(f) => format!("{}: {}", f.code, f.text),
+        None => "no feedback".into(),
+    }
+}
+
+/// Whether two actions make the same decision: the same tool call, or both
+/// text-only turns (their wording may differ).
+fn same_decision(a: &Action, b: &Action) -> bool {
+    match (a, b) {
+        (Action::Turn { call: Some(x), .. }, Action::Turn { call: Some(y), .. }) => x == y,
+        (Action::Turn { call: None, .. }, Action::Turn { call: None, .. }) => true,
+        _ => false,
+    }
+}
+
+impl OracleCoach {
+    /// The true first faulty step and why, from privileged information.
+    fn localize(&self, stage: &FailedStage<'_>) -> (usize, String) {
+        let steps = &stage.steps;
+        let class = stage.failure_class().map_or("failure", |c| c.name());
+        if let Some(l) = steps.iter().position(faulty) {
+            let s = &steps[l];
+            let a = s.action.render();
+            let why = match s.outcome.error {
+                Some(c) if c.is_interface_level() => {
+                    let what = match c {
+                        FailureClass::FormatFailure => "could not be parsed as text plus at most one tool call".into(),
+                        FailureClass::InvalidToolCall => {
+                            format!("was rejected by the tool interface ({})", feedback_text(s))
+                        }
+                        FailureClass::MissingAction => "closed the stage although a tool call was still needed".into(),
+                        _ => "contradicts, ignores or prematurely confirms the active goal or rules".into(),
+                    };
+                    format!("{}: step {l} ({a}) {what}; the faulty step is the flagged one.", c.name())
+                }
+                _ if l > 0 && execution_failed(&steps[l - 1]) => format!(
+                    "{class}: step {} ({}) was a valid decision but its execution failed ({}); step {l} ({a}) ignored \
+                     that feedback and acted as if it had succeeded. The faulty decision is step {l}.",
+                    l - 1,
+                    steps[l - 1].action.render(),
+                    feedback_text(&steps[l - 1])
+                ),
+                _ => format!(
+                    "{class}: step {l} ({a}) is not consistent with the active goal and rules ({}).",
+                    feedback_text(s)
+                ),
+            };
+            return (l, why);
+        }
+        // Every step was valid (e.g. a budget overrun): blame the first step
+        // that departs from the privileged expert.
+        let l = steps
+            .iter()
+            .position(|s| !same_decision(s.action, &s.parent.world.expert_action()))
+            .unwrap_or(steps.len() - 1);
+        let detail =
+            if stage.verdict.detail.is_empty() { "the stage failed".into() } else { stage.verdict.detail.clone() };
+        (
+            l,
+            format!(
+                "{class}: every step was valid but {detail}; step {l} ({}) is the first that departs from what the \
+                 active task needed.",
+                steps[l].action.render()
+            ),
+        )
+    }
+}
+
+impl Coach for OracleCoach {
+    fn model(&self) -> String {
+        ORACLE_MODEL.into()
+    }
+
+    fn diagnose(&self, stage: &FailedStage<'_>, seed: u64) -> Diagnosis {
+        let mut rng = Rng::derived(seed, "diagnosis", 0);
+        let class = stage.failure_class();
+        let (l, why) = self.localize(stage);
+        let interface = class.is_some_and(FailureClass::is_interface_level);
+        let n = stage.steps.len();
+        let wrong = rng.chance(self.p_wrong_step);
+        if wrong && !interface && n > 1 {
+            let mut other = rng.below(n - 1);
+            if other >= l {
+                other += 1;
+            }
+            let s = &stage.steps[other];
+            return Diagnosis {
+                failure_class: class,
+                step: other as u32,
+                diagnosis: format!(
+                    "{}: step {other} ({}) is the suspected first faulty decision ({}).",
+                    class.map_or("failure", |c| c.name()),
+                    s.action.render(),
+                    feedback_text(s)
+                ),
+            };
+        }
+        Diagnosis { failure_class: class, step: l as u32, diagnosis: why }
+    }
+
+    fn propose(&self, stage: &FailedStage<'_>, diagnosis: &Diagnosis, seed: u64) -> Vec<Proposal> {
+        let mut rng = Rng::derived(seed, "correction", 0);
+        let l = (diagnosis.step as usize).min(stage.steps.len() - 1);
+        let s = &stage.steps[l];
+        let mut out = vec![Proposal { kind: CandidateKind::Correction, action: s.parent.world.expert_action() }];
+        if execution_failed(s) && s.outcome.closed.is_none() {
+            out.push(Proposal { kind: CandidateKind::Recovery, action: s.child.world.expert_action() });
+        }
+        for p in &mut out {
+            if rng.chance(self.p_useless) {
+                let world = if p.kind == CandidateKind::Correction { &s.parent.world } else { &s.child.world };
+                p.action = random_call(world, stage.tools, &mut rng);
+            }
+        }
+        out
+    }
+}
+
+/// A schema-valid call of a random tool with arguments drawn from the task's
+/// entity names: a plausible-looking but (usually) useless proposal.
+pub fn random_call(world: &World, tools: &[ToolSpec], rng: &mut Rng) -> Action {
+    let names: Vec<String> = world.spec().interface().names.values().cloned().collect();
+    let tool = rng.pick(tools).clone();
+    let mut args = Map::new();
+    for p in &tool.params {
+        if !p.required && rng.chance(0.5) {
+            continue;
+        }
+        let pick = |rng: &mut Rng| if names.is_empty() { "x".to_string() } else { rng.pick(&names).clone() };
+        let v = match p.ty {
+            ParamType::Str => json!(pick(rng)),
+            ParamType::Int => json!(rng.range(1, 3)),
+            ParamType::ListStr => json!([pick(rng), pick(rng)]),
+            ParamType::DictStr => json!({ pick(rng): pick(rng) }),
+        };
+        args.insert(p.name.clone(), v);
+    }
+    Action::Turn { text: String::new(), call: Some(ToolCall { name: tool.name, arguments: args }) }
+}
+
+/// Parses a `--coach` value (`none` is no coach).
+pub fn parse_coach(spec: &str) -> Result<Option<Box<dyn Coach>>> {
+    match spec {
+        "oracle" => Ok(Some(Box::new(OracleCoach::default()))),
+        "none" => Ok(None),
+        other => Err(Error::Usage(format!("unknown coach {other:?} (known: {})", COACHES.join(", ")))),
+    }
+}
+
+/// The diagnosis and candidates of one coach consultation, with the ids of
+/// its two model calls.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Coached {
+    pub diagnosis: Diagnosis,
+    pub proposals: Vec<Proposal>,
+    /// `[coach_diagnosis, coach_correction]`.
+    pub calls: [u64; 2],
+}
+
+impl Coached {
+    /// The diagnosed step, clamped into the stage.
+    pub fn step(&self, stage: &FailedStage<'_>) -> usize {
+        (self.diagnosis.step as usize).min(stage.steps.len() - 1)
+    }
+}
+
+/// What `q_diag` is given, as logged.
+pub fn diagnosis_request(model: &str, stage: &FailedStage<'_>) -> Value {
+    let start = stage.start();
+    let segment: Vec<Value> = stage
+        .steps
+        .iter()
+        .enumerate()
+        .map(|(i, s)| {
+            json!({
+                "step": i,
+                "node": s.parent.id,
+                "action": s.action,
+                "feedback": s.outcome.feedback,
+                "valid": s.outcome.valid,
+                "error": s.outcome.error,
+            })
+        })
+        .collect();
+    json!({
+        "model": model,
+        "prompt": "diagnosis",
+        "stage": stage.verdict.stage,
+        "instruction": start.world.spec().instruction(stage.verdict.stage as usize),
+        "failure_class": stage.failure_class(),
+        "verdict": stage.verdict,
+        "segment": segment,
+        "privileged": start.world.latent(),
+    })
+}
+
+/// What `q_corr` is given, as logged.
+pub fn correction_request(model: &str, stage: &FailedStage<'_>, diagnosis: &Diagnosis) -> Value {
+    let l = (diagnosis.step as usize).min(stage.steps.len() - 1);
+    let s = &stage.steps[l];
+    json!({
+        "model": model,
+        "prompt": "correction",
+        "diagnosis": diagnosis,
+        "step": l,
+        "action": s.action,
+        "feedback": s.outcome.feedback,
+        "privileged": s.parent.world.latent(),
+        "tools": stage.tools.iter().map(ToolSpec::json_schema).collect::<Vec<_>>(),
+    })
+}
+
+/// Asks `coach` about a failed stage; logs both calls as model-call events.
+/// The draws are seeded from (run seed, failed leaf).
+pub fn consult(tr: &mut TaskRun<'_, '_>, coach: &dyn Coach, stage: &FailedStage<'_>) -> Result<Coached> {
+    let leaf = stage.leaf().id;
+    let seed = derive_seed(tr.run_seed, "coach", leaf);
+    let model = coach.model();
+    let request = diagnosis_request(&model, stage);
+    let diagnosis = coach.diagnose(stage, seed);
+    let answer = serde_json::to_value(&diagnosis).expect("diagnosis serializes");
+    let c0 = log_call(tr, leaf, Role::CoachDiagnosis, &model, request, answer)?;
+    let l = (diagnosis.step as usize).min(stage.steps.len() - 1);
+    let request = correction_request(&model, stage, &diagnosis);
+    let proposals = coach.propose(stage, &diagnosis, seed);
+    let answer = json!({ "candidates": proposals });
+    let c1 = log_call(tr, stage.steps[l].parent.id, Role::CoachCorrection, &model, request, answer)?;
+    Ok(Coached { diagnosis, proposals, calls: [c0, c1] })
+}
+
+fn log_call(
+    tr: &mut TaskRun<'_, '_>,
+    node: u64,
+    role: Role,
+    model: &str,
+    request: Value,
+    answer: Value,
+) -> Result<u64> {
+    let call = tr.rec.next_call();
+    tr.rec.emit(Event::ModelCall(ModelCall {
+        run: tr.rec.run.clone(),
+        task: tr.rec.task,
+        call,
+        node,
+        role,
+        model: model.to_string(),
+        request,
+        response: serde_json::to_string(&answer).expect("answer serializes"),
+        parsed: Some(answer),
+        parse_error: None,
+        latency_ms: 0.0,
+        prompt_tokens: None,
+        completion_tokens: None,
+    }))?;
+    Ok(call)
+}
+
+/// Logs a consultation as an intervention event, with its candidates (and
+/// the child each executed candidate produced).
+pub fn intervention(
+    tr: &mut TaskRun<'_, '_>,
+    stage: &FailedStage<'_>,
+    coached: &Coached,
+    candidates: Vec<Candidate>,
+) -> Result<u64> {
+    let id = tr.rec.next_intervention();
+    tr.rec.emit(Event::Intervention(Intervention {
+        run: tr.rec.run.clone(),
+        task: tr.rec.task,
+        intervention: id,
+        leaf: stage.leaf().id,
+        stage: stage.verdict.stage,
+        failure_class: coached.diagnosis.failure_class,
+        diagnosed_step: coached.step(stage) as u32,
+        diagnosis: coached.diagnosis.diagnosis.clone(),
+        candidates,
+        model_calls: coached.calls.to_vec(),
+    }))?;
+    Ok(id)
+}
+
+/// The raw text a proposal is executed as (what the policy would have written).
+pub fn proposal_raw(p: &Proposal) -> String {
+    render_raw(&p.action)
+}

@@ -12,7 +12,7 @@ use std::io::IsTerminal;
 
 use magma_ingest::Lake;
 use magma_ingest::check::check;
-use magma_ingest::generate::{GenConfig, run_collection};
+use magma_ingest::generate::{GenConfig, default_coach, run_collection};
 use magma_ingest::lake_replay::{node_state, verify};
 use magma_ingest::plan::Plan;
 use magma_ingest::rebuild::rebuild;
@@ -64,9 +64,15 @@ enum Command {
         lake: PathBuf,
         #[arg(long)]
         run: String,
-        /// The collector (this build: rollout).
+        /// The collector (this build: rollout, magma-gen).
         #[arg(long)]
         collector: String,
+        /// B: policy samples per expanded state (magma-gen).
+        #[arg(long, default_value_t = 1)]
+        branching: u32,
+        /// The coach: oracle or none (default: oracle for magma-gen, none otherwise).
+        #[arg(long)]
+        coach: Option<String>,
         /// A plan file (TOML task blocks).
         #[arg(long, value_name = "FILE", conflicts_with = "tasks")]
         plan: Option<PathBuf>,
@@ -179,7 +185,20 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Demo { tasks } => demo(tasks),
-        Command::Gen { lake, run, collector, plan, tasks, seed, policy, jobs, resume, no_injection } => {
+        Command::Gen {
+            lake,
+            run,
+            collector,
+            branching,
+            coach,
+            plan,
+            tasks,
+            seed,
+            policy,
+            jobs,
+            resume,
+            no_injection,
+        } => {
             let plan = match (plan, tasks) {
                 (Some(p), _) => {
                     let text = std::fs::read_to_string(&p).with_context(|| format!("reading plan {}", p.display()))?;
@@ -188,8 +207,19 @@ fn run(cli: Cli) -> Result<()> {
                 (None, Some(n)) => Plan::round_robin(n),
                 (None, None) => bail!("give --plan FILE or --tasks N"),
             };
+            let coach = coach.unwrap_or_else(|| default_coach(&collector).to_string());
+            let cfg = GenConfig {
+                run: run.clone(),
+                collector,
+                plan,
+                seed,
+                policy,
+                injection: !no_injection,
+                branching,
+                coach,
+            };
+            cfg.validate()?;
             let lake = Lake::create_or_open(&lake)?;
-            let cfg = GenConfig { run: run.clone(), collector, plan, seed, policy, injection: !no_injection };
             let tty = std::io::stderr().is_terminal();
             let progress = |done: u32, total: u32| {
                 if tty {
@@ -201,8 +231,10 @@ fn run(cli: Cli) -> Result<()> {
             if tty {
                 eprintln!();
             }
+            let coached =
+                if r.interventions > 0 { format!(", {} coach interventions", r.interventions) } else { String::new() };
             println!(
-                "run {run}: {} tasks in {} batches ({} already committed, {} stale files swept), {} transitions in {:.2} s",
+                "run {run}: {} tasks in {} batches ({} already committed, {} stale files swept), {} transitions{coached} in {:.2} s",
                 r.tasks,
                 r.batches,
                 r.batches_resumed,

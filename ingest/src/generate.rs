@@ -15,9 +15,11 @@ use rayon::prelude::*;
 use serde_json::{Value, json};
 
 use crate::batch::{BatchWriter, EventSink};
+use crate::coach::{COACHES, OracleCoach, parse_coach};
 use crate::collect::{TaskRun, collect_rollout};
 use crate::error::{Error, Result};
 use crate::lake::Lake;
+use crate::magma_gen::{BRANCHING_MAX, collect_magma_gen, limits_json};
 use crate::plan::{Plan, PlannedTask};
 use crate::policy::parse_policy;
 use crate::record::Recorder;
@@ -27,7 +29,15 @@ pub const BATCH_TASKS: usize = 8;
 /// Bound on `--jobs`.
 pub const JOBS_MAX: usize = 256;
 /// The collectors this build has.
-pub const COLLECTORS: &[&str] = &["rollout"];
+pub const COLLECTORS: &[&str] = &["rollout", "magma-gen"];
+
+/// The coach a collector uses when `--coach` is not given.
+pub fn default_coach(collector: &str) -> &'static str {
+    match collector {
+        "magma-gen" => "oracle",
+        _ => "none",
+    }
+}
 
 #[derive(Clone, Debug, PartialEq)]
 pub struct GenConfig {
@@ -37,25 +47,60 @@ pub struct GenConfig {
     pub seed: u64,
     pub policy: String,
     pub injection: bool,
+    /// `B`: policy samples per expanded state.
+    pub branching: u32,
+    /// `oracle` or `none`.
+    pub coach: String,
 }
 
 impl GenConfig {
     /// What `run.json` records: everything that shapes the run (not `--jobs`,
     /// which never changes the result).
     pub fn to_json(&self) -> Value {
-        json!({
+        let mut v = json!({
             "run": self.run,
             "collector": self.collector,
             "seed": self.seed,
             "policy": self.policy,
-            "coach": "none",
+            "coach": self.coach,
+            "branching": self.branching,
             "injection": self.injection,
             "batch_tasks": BATCH_TASKS,
             "plan": self.plan,
             "format": FORMAT_VERSION,
             "events_version": EVENTS_VERSION,
             "versions": crate::versions(),
-        })
+        });
+        if self.coach == "oracle" {
+            v["coach_params"] = OracleCoach::default().params();
+        }
+        if self.collector == "magma-gen" {
+            v["limits"] = limits_json();
+        }
+        v
+    }
+
+    /// Checks the flags together; one-line usage errors.
+    pub fn validate(&self) -> Result<()> {
+        if !COLLECTORS.contains(&self.collector.as_str()) {
+            return Err(Error::Usage(format!(
+                "unknown collector {:?} (this build has: {})",
+                self.collector,
+                COLLECTORS.join(", ")
+            )));
+        }
+        if !COACHES.contains(&self.coach.as_str()) {
+            return Err(Error::Usage(format!("unknown coach {:?} (known: {})", self.coach, COACHES.join(", "))));
+        }
+        if self.branching == 0 || self.branching > BRANCHING_MAX {
+            return Err(Error::Usage(format!("--branching must be 1..={BRANCHING_MAX}, got {}", self.branching)));
+        }
+        if self.collector == "rollout" && (self.branching != 1 || self.coach != "none") {
+            return Err(Error::Usage(
+                "the rollout collector takes neither --branching (it is 1) nor a coach (--coach none)".into(),
+            ));
+        }
+        Ok(())
     }
 }
 
@@ -66,6 +111,8 @@ pub struct GenReport {
     pub batches_resumed: usize,
     pub files_swept: usize,
     pub transitions: u64,
+    /// Coach consultations (magma-gen) in the batches this invocation ran.
+    pub interventions: u64,
 }
 
 fn batch_name(b: usize) -> String {
@@ -81,17 +128,12 @@ pub fn run_collection(
     resume: bool,
     progress: &(dyn Fn(u32, u32) + Sync),
 ) -> Result<GenReport> {
-    if !COLLECTORS.contains(&cfg.collector.as_str()) {
-        return Err(Error::Usage(format!(
-            "unknown collector {:?} (this build has: {})",
-            cfg.collector,
-            COLLECTORS.join(", ")
-        )));
-    }
+    cfg.validate()?;
     if jobs == 0 || jobs > JOBS_MAX {
         return Err(Error::Usage(format!("--jobs must be 1..={JOBS_MAX}")));
     }
     let policy = parse_policy(&cfg.policy)?;
+    let coach = parse_coach(&cfg.coach)?;
     let config = cfg.to_json();
     let mut report = GenReport::default();
     if lake.has_run(&cfg.run) {
@@ -128,7 +170,7 @@ pub fn run_collection(
                 collector: cfg.collector.clone(),
                 seed: cfg.seed,
                 policy: cfg.policy.clone(),
-                coach: "none".into(),
+                coach: cfg.coach.clone(),
                 tasks: tasks.len() as u32,
                 config: config.clone(),
                 versions: crate::versions(),
@@ -149,27 +191,33 @@ pub fn run_collection(
         .num_threads(jobs)
         .build()
         .map_err(|e| Error::Usage(format!("cannot start {jobs} workers: {e}")))?;
-    let transitions: Vec<u64> = pool.install(|| {
+    let counts: Vec<(u64, u64)> = pool.install(|| {
         pending
             .par_iter()
             .map(|(b, chunk)| {
                 let mut w =
                     BatchWriter::begin(lake, &cfg.run, &batch_name(*b), chunk.iter().map(|t| t.index).collect())?;
-                let mut n = 0;
+                let (mut n, mut iv) = (0, 0);
                 for t in chunk.iter() {
                     let spec = Arc::new(t.spec(cfg.seed, cfg.injection, data)?);
                     let mut rec = Recorder::new(&cfg.run, t.index, &mut w);
                     let mut tr = TaskRun::new(&mut rec, spec, cfg.seed, policy.as_ref());
-                    collect_rollout(&mut tr, t)?;
+                    match cfg.collector.as_str() {
+                        "magma-gen" => {
+                            iv += collect_magma_gen(&mut tr, t, cfg.branching, coach.as_deref())?.interventions;
+                        }
+                        _ => collect_rollout(&mut tr, t)?,
+                    }
                     n += tr.stats.transitions;
                     progress(done.fetch_add(1, Ordering::Relaxed) + 1, total);
                 }
                 w.commit()?;
-                Ok(n)
+                Ok((n, iv))
             })
-            .collect::<Result<Vec<u64>>>()
+            .collect::<Result<Vec<(u64, u64)>>>()
     })?;
-    report.transitions = transitions.iter().sum();
+    report.transitions = counts.iter().map(|c| c.0).sum();
+    report.interventions = counts.iter().map(|c| c.1).sum();
     Ok(report)
 }
 

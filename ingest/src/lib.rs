@@ -11,6 +11,7 @@ pub mod error;
 pub mod generate;
 pub mod lake;
 pub mod lake_replay;
+pub mod magma_gen;
 pub mod mcap_log;
 pub mod parquet_out;
 pub mod plan;

@@ -1,0 +1,192 @@
+//! The `magma-gen` collector in memory: every candidate is re-executed from
+//! exactly the logged state of the node the diagnosis names (the parent of
+//! step `l` for a correction, its child for a recovery), under the
+//! perturbation schedule its stage started with; rollouts run from their
+//! stage-start node to their leaf; the tree respects its bounds; and two runs
+//! give the same events.
+
+use std::collections::BTreeMap;
+use std::sync::Arc;
+
+use magma_ingest::batch::VecSink;
+use magma_ingest::coach::OracleCoach;
+use magma_ingest::collect::TaskRun;
+use magma_ingest::magma_gen::{RELEASE_MAX, TREE_NODES_MAX, TreeReport, collect_magma_gen};
+use magma_ingest::plan::Plan;
+use magma_ingest::policy::parse_policy;
+use magma_ingest::record::Recorder;
+use magma_replay::Data;
+use magma_schemas::events::{CandidateKind, Event, Node, Origin, StageStarted, Transition};
+
+const SEED: u64 = 3;
+
+/// Runs the collector on `n` round-robin tasks; the events and reports.
+fn collect(n: u32, branching: u32, coach: &OracleCoach) -> (Vec<Event>, Vec<TreeReport>) {
+    let policy = parse_policy("noisy-oracle:small").unwrap();
+    let mut sink = VecSink::default();
+    let mut reports = Vec::new();
+    for t in Plan::round_robin(n).tasks() {
+        let spec = Arc::new(t.spec(SEED, true, Data::embedded()).unwrap());
+        let mut rec = Recorder::new("r", t.index, &mut sink);
+        let mut tr = TaskRun::new(&mut rec, spec, SEED, policy.as_ref());
+        reports.push(collect_magma_gen(&mut tr, &t, branching, Some(coach)).unwrap());
+    }
+    (sink.0.into_iter().map(|(_, e)| e).collect(), reports)
+}
+
+struct Log {
+    nodes: BTreeMap<u64, Node>,
+    /// child -> transition
+    into: BTreeMap<u64, Transition>,
+    stages: BTreeMap<u64, StageStarted>,
+}
+
+fn index(events: &[Event]) -> Log {
+    let mut log = Log { nodes: BTreeMap::new(), into: BTreeMap::new(), stages: BTreeMap::new() };
+    for e in events {
+        match e {
+            Event::Node(n) => {
+                log.nodes.insert(n.node, n.clone());
+            }
+            Event::Transition(t) => {
+                log.into.insert(t.child, t.clone());
+            }
+            Event::StageStarted(s) => {
+                log.stages.insert(s.node, s.clone());
+            }
+            _ => {}
+        }
+    }
+    log
+}
+
+/// The transitions of the stage that ends at `leaf`, stage start first.
+fn stage_path(log: &Log, leaf: u64) -> Vec<&Transition> {
+    let mut out = Vec::new();
+    let mut cur = leaf;
+    while let Some(t) = log.into.get(&cur) {
+        out.push(t);
+        if t.step == 0 {
+            break;
+        }
+        cur = t.node;
+    }
+    out.reverse();
+    out
+}
+
+#[test]
+fn candidates_start_from_the_logged_parent_state_under_the_stage_perturbations() {
+    let (events, reports) = collect(14, 2, &OracleCoach::default());
+    let log = index(&events);
+    let mut checked = 0;
+    let mut perturbed = 0;
+    for r in reports.iter().flat_map(|r| &r.reexecutions) {
+        let node = &log.nodes[&r.node];
+        assert_eq!(node.state_hash, r.state_hash, "node {}: re-executed from another state than logged", r.node);
+        let stage = &log.stages[&r.stage_start];
+        assert_eq!(node.stage, stage.stage);
+        assert_eq!(
+            serde_json::to_value(&r.perturbations).unwrap(),
+            stage.perturbations,
+            "node {}: re-executed under other perturbations than its stage's",
+            r.node
+        );
+        perturbed += usize::from(!r.perturbations.is_empty());
+        checked += 1;
+    }
+    assert!(checked >= 10, "only {checked} re-executions");
+    assert!(perturbed > 0, "no re-execution under a non-empty perturbation schedule");
+}
+
+#[test]
+fn candidates_run_from_the_diagnosed_step_and_are_logged_with_their_origin() {
+    let (events, _) = collect(14, 2, &OracleCoach::default());
+    let log = index(&events);
+    let mut executed = 0;
+    for e in &events {
+        let Event::Intervention(iv) = e else { continue };
+        let path = stage_path(&log, iv.leaf);
+        assert_eq!(path.last().unwrap().child, iv.leaf);
+        assert!(path.last().unwrap().stage_closed);
+        assert_eq!(path.last().unwrap().stage_success, Some(false), "the coach only reads failed stages");
+        let l = iv.diagnosed_step as usize;
+        let at = path[l];
+        assert_eq!(at.step as usize, l);
+        assert_eq!(iv.model_calls.len(), 2);
+        for c in &iv.candidates {
+            let expected = match c.kind {
+                CandidateKind::Correction => at.node,
+                CandidateKind::Recovery => at.child,
+            };
+            assert_eq!(
+                c.node, expected,
+                "intervention {}: candidate {:?} from the wrong node",
+                iv.intervention, c.kind
+            );
+            let Some(child) = c.child else { continue };
+            executed += 1;
+            let t = &log.into[&child];
+            assert_eq!(t.node, c.node);
+            assert_eq!(t.action, c.action);
+            assert_eq!(t.model_call, Some(iv.model_calls[1]), "the transition names the correction call");
+            let origin = match c.kind {
+                CandidateKind::Correction => Origin::CoachCorrection,
+                CandidateKind::Recovery => Origin::CoachRecovery,
+            };
+            assert_eq!(log.nodes[&child].origin, origin);
+        }
+    }
+    assert!(executed >= 10, "only {executed} executed candidates");
+}
+
+#[test]
+fn rollouts_run_from_the_stage_start_to_a_closed_leaf() {
+    let (events, reports) = collect(14, 2, &OracleCoach::default());
+    let log = index(&events);
+    let mut edges: BTreeMap<u64, Vec<(u64, u64)>> = BTreeMap::new();
+    for e in &events {
+        if let Event::RolloutEdge(x) = e {
+            edges.entry(x.rollout).or_default().push((x.node, x.child));
+        }
+    }
+    let mut coached = 0;
+    for e in &events {
+        let Event::Rollout(r) = e else { continue };
+        let es = &edges[&r.rollout];
+        assert_eq!(es.first().unwrap().0, r.root);
+        assert_eq!(es.last().unwrap().1, r.leaf);
+        assert!(es.windows(2).all(|w| w[0].1 == w[1].0), "rollout {} is not a path", r.rollout);
+        assert!(log.stages.contains_key(&r.root), "rollout {} does not start at a stage start", r.rollout);
+        let last = &log.into[&r.leaf];
+        assert!(last.stage_closed);
+        assert_eq!(last.stage_success, Some(r.success));
+        assert_eq!(es.len() as u32, r.steps);
+        coached += usize::from(es.iter().any(|(_, c)| log.nodes[c].origin != Origin::PolicySample));
+    }
+    assert!(coached > 0, "no rollout through a coach candidate");
+    for (r, e) in reports.iter().zip(Plan::round_robin(14).tasks()) {
+        let nodes = log.nodes.values().filter(|n| magma_schemas::events::task_of_id(n.node) == e.index).count();
+        assert!(nodes as u64 <= TREE_NODES_MAX);
+        assert!(r.stages_completed as usize <= e.spec(SEED, true, Data::embedded()).unwrap().stages_len());
+    }
+    // Stage-wise release: at most RELEASE_MAX stage starts per stage and
+    // task, plus relaxation.
+    let mut starts: BTreeMap<(u32, u32), usize> = BTreeMap::new();
+    for s in log.stages.values() {
+        *starts.entry((s.task, s.stage)).or_default() += 1;
+    }
+    for ((task, stage), n) in starts {
+        let relaxed = reports[task as usize].relaxed as usize;
+        assert!(n <= RELEASE_MAX + relaxed, "task {task} stage {stage}: {n} stage starts");
+    }
+}
+
+#[test]
+fn the_collector_is_deterministic_and_the_coach_changes_the_tree() {
+    let (a, _) = collect(7, 1, &OracleCoach::default());
+    let (b, _) = collect(7, 1, &OracleCoach::default());
+    assert_eq!(a, b);
+    let (c, _) = collect(7, 1, &OracleCoach { p_wrong_step: 1.0, p_useless: 1.0 });
+    assert_ne!(a, c, "coach fallibility must show in the tree");
+}

@@ -84,6 +84,15 @@ pub struct Reexecution {
     pub perturbations: Vec<Perturbation>,
 }
 
+/// One parent released by relaxation: a successful leaf of stage
+/// `from_stage` released because stage `starved_stage` got no successful leaf.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Relaxation {
+    pub starved_stage: u32,
+    pub from_stage: u32,
+    pub node: u64,
+}
+
 /// What the collector did for one task.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct TreeReport {
@@ -93,7 +102,7 @@ pub struct TreeReport {
     pub candidates: u64,
     pub candidates_executed: u64,
     /// Parents released by relaxation.
-    pub relaxed: u64,
+    pub relaxed: Vec<Relaxation>,
     /// The deepest stage with a successful leaf, plus one (0: none).
     pub stages_completed: u32,
     /// A branch did not start because a bound would have been passed.
@@ -384,7 +393,9 @@ pub fn collect_magma_gen(
         }
         parents = release(&mut pools[k], &mut released[k], relax_left.min(RELEASE_MAX), true);
         relax_left -= parents.len();
-        tree.report.relaxed += parents.len() as u64;
+        for p in &parents {
+            tree.report.relaxed.push(Relaxation { starved_stage: j as u32, from_stage: k as u32, node: p.id });
+        }
         j = k + 1;
     }
     Ok(tree.report)

@@ -11,7 +11,7 @@ use std::sync::Arc;
 use magma_ingest::batch::VecSink;
 use magma_ingest::coach::OracleCoach;
 use magma_ingest::collect::TaskRun;
-use magma_ingest::magma_gen::{RELEASE_MAX, TREE_NODES_MAX, TreeReport, collect_magma_gen};
+use magma_ingest::magma_gen::{RELAX_MAX, RELEASE_MAX, TREE_NODES_MAX, TreeReport, collect_magma_gen};
 use magma_ingest::plan::Plan;
 use magma_ingest::policy::parse_policy;
 use magma_ingest::record::Recorder;
@@ -33,6 +33,15 @@ fn collect(n: u32, branching: u32, coach: &OracleCoach) -> (Vec<Event>, Vec<Tree
     }
     (sink.0.into_iter().map(|(_, e)| e).collect(), reports)
 }
+
+/// The tree most tests read: 28 tasks (every scenario four times), B = 2,
+/// the default (fallible) oracle coach; collected once.
+fn shared() -> &'static (Vec<Event>, Vec<TreeReport>) {
+    static TREE: std::sync::OnceLock<(Vec<Event>, Vec<TreeReport>)> = std::sync::OnceLock::new();
+    TREE.get_or_init(|| collect(SHARED_TASKS, 2, &OracleCoach::default()))
+}
+
+const SHARED_TASKS: u32 = 28;
 
 struct Log {
     nodes: BTreeMap<u64, Node>,
@@ -77,8 +86,8 @@ fn stage_path(log: &Log, leaf: u64) -> Vec<&Transition> {
 
 #[test]
 fn candidates_start_from_the_logged_parent_state_under_the_stage_perturbations() {
-    let (events, reports) = collect(14, 2, &OracleCoach::default());
-    let log = index(&events);
+    let (events, reports) = shared();
+    let log = index(events);
     let mut checked = 0;
     let mut perturbed = 0;
     for r in reports.iter().flat_map(|r| &r.reexecutions) {
@@ -101,10 +110,10 @@ fn candidates_start_from_the_logged_parent_state_under_the_stage_perturbations()
 
 #[test]
 fn candidates_run_from_the_diagnosed_step_and_are_logged_with_their_origin() {
-    let (events, _) = collect(14, 2, &OracleCoach::default());
-    let log = index(&events);
+    let (events, _) = shared();
+    let log = index(events);
     let mut executed = 0;
-    for e in &events {
+    for e in events {
         let Event::Intervention(iv) = e else { continue };
         let path = stage_path(&log, iv.leaf);
         assert_eq!(path.last().unwrap().child, iv.leaf);
@@ -142,16 +151,16 @@ fn candidates_run_from_the_diagnosed_step_and_are_logged_with_their_origin() {
 
 #[test]
 fn rollouts_run_from_the_stage_start_to_a_closed_leaf() {
-    let (events, reports) = collect(14, 2, &OracleCoach::default());
-    let log = index(&events);
+    let (events, reports) = shared();
+    let log = index(events);
     let mut edges: BTreeMap<u64, Vec<(u64, u64)>> = BTreeMap::new();
-    for e in &events {
+    for e in events {
         if let Event::RolloutEdge(x) = e {
             edges.entry(x.rollout).or_default().push((x.node, x.child));
         }
     }
     let mut coached = 0;
-    for e in &events {
+    for e in events {
         let Event::Rollout(r) = e else { continue };
         let es = &edges[&r.rollout];
         assert_eq!(es.first().unwrap().0, r.root);
@@ -165,7 +174,7 @@ fn rollouts_run_from_the_stage_start_to_a_closed_leaf() {
         coached += usize::from(es.iter().any(|(_, c)| log.nodes[c].origin != Origin::PolicySample));
     }
     assert!(coached > 0, "no rollout through a coach candidate");
-    for (r, e) in reports.iter().zip(Plan::round_robin(14).tasks()) {
+    for (r, e) in reports.iter().zip(Plan::round_robin(SHARED_TASKS).tasks()) {
         let nodes = log.nodes.values().filter(|n| magma_schemas::events::task_of_id(n.node) == e.index).count();
         assert!(nodes as u64 <= TREE_NODES_MAX);
         assert!(r.stages_completed as usize <= e.spec(SEED, true, Data::embedded()).unwrap().stages_len());
@@ -177,7 +186,7 @@ fn rollouts_run_from_the_stage_start_to_a_closed_leaf() {
         *starts.entry((s.task, s.stage)).or_default() += 1;
     }
     for ((task, stage), n) in starts {
-        let relaxed = reports[task as usize].relaxed as usize;
+        let relaxed = reports[task as usize].relaxed.len();
         assert!(n <= RELEASE_MAX + relaxed, "task {task} stage {stage}: {n} stage starts");
     }
 }
@@ -189,4 +198,53 @@ fn the_collector_is_deterministic_and_the_coach_changes_the_tree() {
     assert_eq!(a, b);
     let (c, _) = collect(7, 1, &OracleCoach { p_wrong_step: 1.0, p_useless: 1.0 });
     assert_ne!(a, c, "coach fallibility must show in the tree");
+}
+
+#[test]
+fn a_starved_stage_relaxes_from_upstream_pools_and_a_task_without_success_stops() {
+    let (events, reports) = shared();
+    let log = index(events);
+    let mut relaxed_tasks = 0;
+    for (task, r) in reports.iter().enumerate() {
+        let task = task as u32;
+        let mine = |e: &&Event| match e {
+            Event::StageStarted(s) => s.task == task,
+            Event::Rollout(x) => x.task == task,
+            _ => false,
+        };
+        let evs: Vec<&Event> = events.iter().filter(mine).collect();
+        let last_started = evs
+            .iter()
+            .filter_map(|e| match e {
+                Event::StageStarted(s) => Some(s.stage),
+                _ => None,
+            })
+            .max()
+            .unwrap();
+        // No later subgoal is received without a success in the one before.
+        assert!(last_started <= r.stages_completed, "task {task}: stage {last_started} started");
+        assert!(r.relaxed.len() <= RELAX_MAX);
+        let Some(first) = r.relaxed.first() else { continue };
+        relaxed_tasks += 1;
+        // The released node is a successful, not yet released leaf of an
+        // upstream stage, and the starved stage had no success before it.
+        assert!(first.from_stage < first.starved_stage);
+        assert_eq!(log.nodes[&first.node].stage, first.from_stage + 1);
+        let at = evs
+            .iter()
+            .position(|e| matches!(e, Event::StageStarted(s) if s.node == first.node))
+            .expect("a relaxed parent is expanded");
+        assert!(
+            evs[..at].iter().any(|e| matches!(e, Event::Rollout(x) if x.leaf == first.node && x.success)),
+            "task {task}: relaxed node {} is not a successful leaf",
+            first.node
+        );
+        assert!(
+            !evs[..at].iter().any(|e| matches!(e, Event::Rollout(x) if x.stage == first.starved_stage && x.success)),
+            "task {task}: stage {} did not starve",
+            first.starved_stage
+        );
+        assert!(!evs[..at].iter().any(|e| matches!(e, Event::StageStarted(s) if s.node == first.node)));
+    }
+    assert!(relaxed_tasks > 0, "no task relaxed");
 }

@@ -12,7 +12,7 @@ use std::io::IsTerminal;
 
 use magma_ingest::Lake;
 use magma_ingest::check::check;
-use magma_ingest::generate::{GenConfig, run_collection};
+use magma_ingest::generate::{GenConfig, default_coach, run_collection};
 use magma_ingest::lake_replay::{node_state, verify};
 use magma_ingest::plan::Plan;
 use magma_ingest::rebuild::rebuild;
@@ -64,9 +64,15 @@ enum Command {
         lake: PathBuf,
         #[arg(long)]
         run: String,
-        /// The collector (this build: rollout).
+        /// The collector (this build: rollout, magma-gen).
         #[arg(long)]
         collector: String,
+        /// B: policy samples per expanded state (magma-gen).
+        #[arg(long, default_value_t = 1)]
+        branching: u32,
+        /// The coach: oracle or none (default: oracle for magma-gen, none otherwise).
+        #[arg(long)]
+        coach: Option<String>,
         /// A plan file (TOML task blocks).
         #[arg(long, value_name = "FILE", conflicts_with = "tasks")]
         plan: Option<PathBuf>,
@@ -182,7 +188,20 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Demo { lake, tasks } => demo(&lake, tasks),
-        Command::Gen { lake, run, collector, plan, tasks, seed, policy, jobs, resume, no_injection } => {
+        Command::Gen {
+            lake,
+            run,
+            collector,
+            branching,
+            coach,
+            plan,
+            tasks,
+            seed,
+            policy,
+            jobs,
+            resume,
+            no_injection,
+        } => {
             let plan = match (plan, tasks) {
                 (Some(p), _) => {
                     let text = std::fs::read_to_string(&p).with_context(|| format!("reading plan {}", p.display()))?;
@@ -191,8 +210,19 @@ fn run(cli: Cli) -> Result<()> {
                 (None, Some(n)) => Plan::round_robin(n),
                 (None, None) => bail!("give --plan FILE or --tasks N"),
             };
+            let coach = coach.unwrap_or_else(|| default_coach(&collector).to_string());
+            let cfg = GenConfig {
+                run: run.clone(),
+                collector,
+                plan,
+                seed,
+                policy,
+                injection: !no_injection,
+                branching,
+                coach,
+            };
+            cfg.validate()?;
             let lake = Lake::create_or_open(&lake)?;
-            let cfg = GenConfig { run: run.clone(), collector, plan, seed, policy, injection: !no_injection };
             let tty = std::io::stderr().is_terminal();
             let progress = |done: u32, total: u32| {
                 if tty {
@@ -204,8 +234,10 @@ fn run(cli: Cli) -> Result<()> {
             if tty {
                 eprintln!();
             }
+            let coached =
+                if r.interventions > 0 { format!(", {} coach interventions", r.interventions) } else { String::new() };
             println!(
-                "run {run}: {} tasks in {} batches ({} already committed, {} stale files swept), {} transitions in {:.2} s",
+                "run {run}: {} tasks in {} batches ({} already committed, {} stale files swept), {} transitions{coached} in {:.2} s",
                 r.tasks,
                 r.batches,
                 r.batches_resumed,
@@ -431,30 +463,45 @@ fn demo(lake_dir: &Path, tasks: u64) -> Result<()> {
     }
     println!("\n{total_steps} transitions in {:.2} s", t0.elapsed().as_secs_f64());
 
-    println!("\n2. the lake: one on-policy rollout per task (noisy-oracle:small), MCAP + Parquet\n");
+    println!(
+        "\n2. the lake: the same tasks collected on-policy (rollout) and as MAGMA-GEN trees (coach + re-execution)\n"
+    );
     let lake = Lake::create_or_open(lake_dir)?;
-    let run = "demo-rollout";
-    let cfg = GenConfig {
-        run: run.into(),
-        collector: "rollout".into(),
-        plan: Plan::round_robin((tasks * 7) as u32),
-        seed: 1,
-        policy: "noisy-oracle:small".into(),
-        injection: true,
-    };
-    let t1 = Instant::now();
-    let r = run_collection(&lake, &cfg, 2, true, &|_, _| {})?;
-    println!("   run {run}: {} tasks, {} transitions ({:.2} s)", r.tasks, r.transitions, t1.elapsed().as_secs_f64());
+    let runs = [("demo-rollout", "rollout", "none"), ("demo-magma-gen", "magma-gen", "oracle")];
+    for (run, collector, coach) in runs {
+        let cfg = GenConfig {
+            run: run.into(),
+            collector: collector.into(),
+            plan: Plan::round_robin((tasks * 7) as u32),
+            seed: 1,
+            policy: "noisy-oracle:small".into(),
+            injection: true,
+            branching: 1,
+            coach: coach.into(),
+        };
+        cfg.validate()?;
+        let t1 = Instant::now();
+        let r = run_collection(&lake, &cfg, 2, true, &|_, _| {})?;
+        println!(
+            "   run {run:<15} {:>3} tasks {:>6} transitions ({:.2} s)",
+            r.tasks,
+            r.transitions,
+            t1.elapsed().as_secs_f64()
+        );
+    }
     let c = check(&lake)?;
     if !c.problems.is_empty() {
         bail!("lake check: {}", c.problems[0]);
     }
     println!("   lake check: {} batches, {} files, MCAP and Parquet agree", c.batches, c.files);
-    let v = verify(&lake, run)?;
-    if let Some((node, logged, got)) = v.mismatch {
-        bail!("replay verify: node {node} replayed to {got}, logged {logged}");
+    for (run, _, _) in runs {
+        let v = verify(&lake, run)?;
+        if let Some((node, logged, got)) = v.mismatch {
+            bail!("replay verify {run}: node {node} replayed to {got}, logged {logged}");
+        }
+        println!("   replay verify {run}: {} nodes replayed from the log, every state hash matches", v.nodes);
     }
-    println!("   replay verify: {} nodes replayed from the log, every state hash matches", v.nodes);
+    let run = "demo-magma-gen";
     let shown = lake_dir.display();
     println!("\nwhere things are:\n   {shown}/runs/{run}/log/*.mcap       the events (open in Foxglove)");
     println!("   {shown}/tables/*/run={run}/        the Parquet tables (DuckDB, Polars, pyarrow, Spark)");

@@ -5,11 +5,13 @@
 
 pub mod batch;
 pub mod check;
+pub mod coach;
 pub mod collect;
 pub mod error;
 pub mod generate;
 pub mod lake;
 pub mod lake_replay;
+pub mod magma_gen;
 pub mod mcap_log;
 pub mod parquet_out;
 pub mod plan;

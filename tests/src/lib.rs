@@ -34,6 +34,27 @@ pub fn assert_one_line_error(r: &Run, needle: &str) {
     assert!(lines[0].contains(needle), "error {:?} does not mention {needle:?}", lines[0]);
 }
 
+/// blake3 of every file under `root`, by relative path: what "byte-identical
+/// lakes" means in the tests.
+pub fn digests(root: &Path) -> std::collections::BTreeMap<String, String> {
+    fn walk(root: &Path, dir: &Path, out: &mut std::collections::BTreeMap<String, String>) {
+        let mut entries: Vec<_> =
+            std::fs::read_dir(dir).expect("readable dir").map(|e| e.expect("entry").path()).collect();
+        entries.sort();
+        for p in entries {
+            if p.is_dir() {
+                walk(root, &p, out);
+            } else {
+                let rel = p.strip_prefix(root).expect("under root").to_string_lossy().into_owned();
+                out.insert(rel, blake3::hash(&std::fs::read(&p).expect("readable file")).to_hex().to_string());
+            }
+        }
+    }
+    let mut out = std::collections::BTreeMap::new();
+    walk(root, root, &mut out);
+    out
+}
+
 /// The workspace root (for reading ARCHITECTURE.md, sources, data).
 pub fn workspace_root() -> &'static Path {
     Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/.."))

@@ -10,7 +10,7 @@ use std::process::{Command, Stdio};
 use std::time::Duration;
 
 use magma_replay::Rng;
-use magma_tests::{assert_one_line_error, run};
+use magma_tests::{assert_one_line_error, digests, run};
 
 const BIN: &str = env!("CARGO_BIN_EXE_magma");
 const TASKS: &str = "48";
@@ -47,24 +47,6 @@ fn generate(lake: &Path, jobs: &str) {
     let l = lake.to_str().unwrap();
     let r = run(BIN, &gen_args(l, jobs, false));
     assert_eq!(r.code, 0, "{r:?}");
-}
-
-/// blake3 of every file under `root`, by relative path.
-fn digests(root: &Path) -> BTreeMap<String, String> {
-    fn walk(root: &Path, dir: &Path, out: &mut BTreeMap<String, String>) {
-        for e in std::fs::read_dir(dir).unwrap() {
-            let p = e.unwrap().path();
-            if p.is_dir() {
-                walk(root, &p, out);
-            } else {
-                let rel = p.strip_prefix(root).unwrap().to_string_lossy().into_owned();
-                out.insert(rel, blake3::hash(&std::fs::read(&p).unwrap()).to_hex().to_string());
-            }
-        }
-    }
-    let mut out = BTreeMap::new();
-    walk(root, root, &mut out);
-    out
 }
 
 /// A fresh lake of the reference run, in a directory of its own.

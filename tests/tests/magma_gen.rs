@@ -8,7 +8,7 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
 use magma_schemas::events::{Event, Origin};
-use magma_tests::{assert_one_line_error, run};
+use magma_tests::{assert_one_line_error, digests, run};
 
 const BIN: &str = env!("CARGO_BIN_EXE_magma");
 
@@ -39,23 +39,6 @@ fn gen_tree(lake: &Path, jobs: &str) {
     ];
     let r = run(BIN, &args);
     assert_eq!(r.code, 0, "{r:?}");
-}
-
-fn digests(root: &Path) -> BTreeMap<String, String> {
-    fn walk(root: &Path, dir: &Path, out: &mut BTreeMap<String, String>) {
-        for e in std::fs::read_dir(dir).unwrap() {
-            let p = e.unwrap().path();
-            if p.is_dir() {
-                walk(root, &p, out);
-            } else {
-                let rel = p.strip_prefix(root).unwrap().to_string_lossy().into_owned();
-                out.insert(rel, blake3::hash(&std::fs::read(&p).unwrap()).to_hex().to_string());
-            }
-        }
-    }
-    let mut out = BTreeMap::new();
-    walk(root, root, &mut out);
-    out
 }
 
 fn events(lake: &Path) -> Vec<Event> {

@@ -254,4 +254,14 @@ impl<S: Scenario> Episode<S> {
     pub fn expert(&self) -> ExpertMove {
         S::expert(&self.world, &self.goal, &self.perts)
     }
+
+    /// The move that ignores the failure of the stage's last step, when that
+    /// step was a tool call whose feedback reported `Failed`.
+    pub fn expert_ignoring_failure(&self) -> Option<ExpertMove> {
+        let last = self.trace.last()?;
+        if last.call.is_none() || !last.feedback.as_ref().is_some_and(|f| f.status == FeedbackStatus::Failed) {
+            return None;
+        }
+        S::expert_ignoring_failure(&self.world, &self.goal, &self.perts)
+    }
 }

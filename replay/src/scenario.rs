@@ -114,6 +114,17 @@ pub trait Scenario: 'static + Clone + Debug + PartialEq + Send + Sync {
     fn attributes(world: &Self::World, iface: &Interface) -> Map<String, Value>;
     /// The privileged oracle's best next action.
     fn expert(world: &Self::World, goal: &Self::Goal, perts: &PerturbState) -> ExpertMove;
+    /// The action a policy takes when it ignores the failure of the last tool
+    /// call, i.e. what the expert would do next had that call succeeded (the
+    /// paper's most frequent decision error: "following a failed grasp with a
+    /// placement command ignores the execution outcome"). `None` when the
+    /// last call did not fail or there is no such action. The episode asks
+    /// only when the last step of the stage reported `FeedbackStatus::Failed`
+    /// (a lost report cannot be ignored), so a scenario need only remember
+    /// which of its own calls failed.
+    fn expert_ignoring_failure(_world: &Self::World, _goal: &Self::Goal, _perts: &PerturbState) -> Option<ExpertMove> {
+        None
+    }
     /// `z`, for display as privileged information.
     fn latent(world: &Self::World, goal: &Self::Goal) -> Value;
 

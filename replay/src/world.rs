@@ -358,6 +358,19 @@ impl World {
         })
     }
 
+    /// What a policy does when it ignores the failure of the last tool call
+    /// (the expert's next action had that call succeeded), in surface names;
+    /// `None` unless the stage's last step was a call whose feedback
+    /// reported `Failed`. Privileged.
+    pub fn expert_ignoring_failure(&self) -> Option<Action> {
+        with_episode!(self, s, e, _S => {
+            e.expert_ignoring_failure().map(|m| Action::Turn {
+                text: s.interface.surface_text(&m.text),
+                call: m.call.as_ref().map(|c| s.interface.surface_call(c)),
+            })
+        })
+    }
+
     /// `z = (goal, rules)` and the perturbations: privileged, never shown to
     /// the policy.
     pub fn latent(&self) -> Value {

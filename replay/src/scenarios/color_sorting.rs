@@ -195,6 +195,9 @@ pub struct StageLog {
     pub queries_since_move: u32,
     /// Cubes the robot reported unreachable in this stage.
     pub unreachable_seen: BTreeSet<String>,
+    /// The cube whose take the last tool call attempted and that failed
+    /// (grasp failed or out of reach), for `expert_ignoring_failure`.
+    pub failed_take: Option<String>,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -579,6 +582,7 @@ impl Scenario for ColorSorting {
         iface: &Interface,
     ) -> Feedback {
         let s = |n: &str| iface.surface(n).to_string();
+        world.stage.failed_take = None;
         match call.tool.as_str() {
             GET => {
                 let misses = perts.detection_misses();
@@ -625,6 +629,7 @@ impl Scenario for ColorSorting {
                 world.stage.queries_since_move = 0;
                 if !world.table.reachable(&name) {
                     world.stage.unreachable_seen.insert(name.clone());
+                    world.stage.failed_take = Some(name.clone());
                     return Feedback::failed("unreachable", format!("{} is out of reach.", s(&name)));
                 }
                 let Some(body) = world.table.lift(&name) else {
@@ -635,6 +640,7 @@ impl Scenario for ColorSorting {
                     let p = body.pos;
                     world.table.release(&name, body, [p[0], p[1] + GRASP_FAIL_LIFT_M, p[2]], [0.0; 3]);
                     world.observed.insert(name.clone(), world.location(&name));
+                    world.stage.failed_take = Some(name.clone());
                     return Feedback::failed(
                         "grasp_failed",
                         format!("The grasp of {} failed; the cube is still on the table.", s(&name)),
@@ -764,6 +770,13 @@ impl Scenario for ColorSorting {
             world.box_of.iter().map(|(c, b)| (iface.surface(b).to_string(), json!(iface.surface(c)))).collect();
         m.insert(iface.attribute("boxes").into(), Value::Object(boxes));
         m
+    }
+
+    /// After a failed or unreachable take: putting the cube into its color's
+    /// box as if it were held (the paper's example of ignoring feedback).
+    fn expert_ignoring_failure(world: &World, _goal: &Goal, _perts: &PerturbState) -> Option<ExpertMove> {
+        let cube = world.stage.failed_take.as_ref()?;
+        Some(ExpertMove::call("", CanonCall::new(PUT, &[("color", json!(world.color(cube)))])))
     }
 
     fn expert(world: &World, goal: &Goal, _perts: &PerturbState) -> ExpertMove {

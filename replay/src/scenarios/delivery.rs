@@ -434,6 +434,16 @@ impl Scenario for Delivery {
         m
     }
 
+    /// After a partial delivery: closing the stage as if the order were
+    /// fully packed. The episode asks only right after a `Failed` step, and
+    /// the only failing call is a cycle with missing products, so the stage's
+    /// last cycle is that call.
+    fn expert_ignoring_failure(world: &World, goal: &Goal, _perts: &PerturbState) -> Option<ExpertMove> {
+        let Goal::Cycle { order, .. } = goal else { return None };
+        world.stage_log.last().filter(|l| !l.missing.is_empty())?;
+        Some(ExpertMove::say(format!("Done: order {order} is fully packed.")))
+    }
+
     fn expert(world: &World, goal: &Goal, _perts: &PerturbState) -> ExpertMove {
         let recipe_text = |r: &[String]| {
             if r.is_empty() { "empty".to_string() } else { list(r) }

@@ -237,6 +237,9 @@ pub struct StageLog {
     pub unreachable_seen: BTreeSet<String>,
     /// Tool calls that changed the world.
     pub moves: u32,
+    /// The item whose take the last tool call attempted and that failed
+    /// (out of reach), for `expert_ignoring_failure`.
+    pub failed_take: Option<String>,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -497,6 +500,7 @@ impl Scenario for Laundry {
         call: &CanonCall,
         iface: &Interface,
     ) -> Feedback {
+        world.stage.failed_take = None;
         match call.tool.as_str() {
             TAKE => {
                 let Some(name) = call.str_arg("name") else {
@@ -522,6 +526,7 @@ impl Scenario for Laundry {
                 }
                 if !world.table.reachable(name) {
                     world.stage.unreachable_seen.insert(name.to_string());
+                    world.stage.failed_take = Some(name.to_string());
                     return Feedback::failed("unreachable", format!("{} is out of reach.", iface.surface(name)));
                 }
                 let Some(body) = world.table.lift(name) else {
@@ -665,6 +670,13 @@ impl Scenario for Laundry {
         m.insert(iface.attribute("holding").into(), world.held().map_or(Value::Null, |h| json!(iface.surface(h))));
         m.insert(iface.attribute("washed").into(), surf(&world.washed));
         m
+    }
+
+    /// After a take that reported `unreachable`: dropping into the drum as if
+    /// the item were held.
+    fn expert_ignoring_failure(world: &World, _goal: &Goal, _perts: &PerturbState) -> Option<ExpertMove> {
+        world.stage.failed_take.as_ref()?;
+        Some(ExpertMove::call("", CanonCall::new(DROP, &[])))
     }
 
     fn expert(world: &World, goal: &Goal, _perts: &PerturbState) -> ExpertMove {

@@ -311,6 +311,9 @@ pub struct World {
     pub cups: Vec<String>,
     /// Cups brewed in the whole task.
     pub cups_total: u32,
+    /// The pod whose load the last tool call attempted and that failed (out
+    /// of reach), for `expert_ignoring_failure`.
+    pub failed_load: Option<String>,
 }
 
 /// One load attempt of `pod`: true if it fails because the pod is out of reach.
@@ -437,6 +440,7 @@ impl Scenario for MakeCoffee {
             ops: Vec::new(),
             cups: Vec::new(),
             cups_total: 0,
+            failed_load: None,
         }
     }
 
@@ -491,6 +495,7 @@ impl Scenario for MakeCoffee {
         call: &CanonCall,
         iface: &Interface,
     ) -> Feedback {
+        world.failed_load = None;
         match call.tool.as_str() {
             PLACE_MUG => {
                 world.ops.push(Op::PlaceMug);
@@ -519,6 +524,7 @@ impl Scenario for MakeCoffee {
                 }
                 let s = iface.surface(pod);
                 if load_unreachable(perts, pod) {
+                    world.failed_load = Some(pod.to_string());
                     return Feedback::failed(
                         "unreachable",
                         format!(
@@ -671,6 +677,13 @@ impl Scenario for MakeCoffee {
         );
         m.insert(iface.attribute("cups_this_request").into(), surf(&world.cups));
         m
+    }
+
+    /// After a load that reported `unreachable`: starting the machine as if
+    /// the capsule were in (a cup of hot water).
+    fn expert_ignoring_failure(world: &World, _goal: &Goal, _perts: &PerturbState) -> Option<ExpertMove> {
+        world.failed_load.as_ref()?;
+        Some(ExpertMove::call("", CanonCall::new(START_MACHINE, &[])))
     }
 
     fn expert(world: &World, goal: &Goal, _perts: &PerturbState) -> ExpertMove {

@@ -234,6 +234,9 @@ pub struct StageLog {
     pub removed: BTreeSet<String>,
     /// `(object, container)` puts that deviate from the goal.
     pub misplaced: Vec<(String, String)>,
+    /// The object whose take the last tool call attempted and that failed
+    /// (grasp failed or out of reach), for `expert_ignoring_failure`.
+    pub failed_take: Option<String>,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -404,6 +407,7 @@ fn take(world: &mut World, perts: &mut PerturbState, name: &str, iface: &Interfa
         );
     }
     if !world.table.reachable(name) {
+        world.log.failed_take = Some(name.to_string());
         return Feedback::failed("unreachable", format!("{} is out of reach.", iface.surface(name)));
     }
     let Some(body) = world.table.lift(name) else {
@@ -414,6 +418,7 @@ fn take(world: &mut World, perts: &mut PerturbState, name: &str, iface: &Interfa
         // physics decides where it comes back to rest.
         let at = [body.pos[0], body.pos[1] + FAILED_LIFT_M, body.pos[2]];
         world.table.release(name, body, at, [0.0; 3]);
+        world.log.failed_take = Some(name.to_string());
         return Feedback::failed(
             "grasp_failed",
             format!("The grasp failed: {} slipped out of the gripper back onto the table.", iface.surface(name)),
@@ -705,6 +710,7 @@ impl Scenario for Sorting {
         call: &CanonCall,
         iface: &Interface,
     ) -> Feedback {
+        world.log.failed_take = None;
         let mut fb = match call.tool.as_str() {
             DETECT => detect(world, perts, iface),
             TAKE => match call.str_arg("name") {
@@ -809,6 +815,14 @@ impl Scenario for Sorting {
             Value::Array(world.containers.iter().map(|c| json!(iface.surface(c))).collect()),
         );
         m
+    }
+
+    /// After a failed take: putting the object into its target as if it
+    /// were held (`None` if the goal no longer covers it).
+    fn expert_ignoring_failure(world: &World, goal: &Goal, _perts: &PerturbState) -> Option<ExpertMove> {
+        let object = world.log.failed_take.as_ref()?;
+        let target = required(world, goal).get(object)?.clone();
+        Some(ExpertMove::call("", CanonCall::new(PUT, &[("target", json!(target))])))
     }
 
     fn expert(world: &World, goal: &Goal, _perts: &PerturbState) -> ExpertMove {

@@ -6,8 +6,14 @@
 //! `chat::parse_raw`), so malformed output is logged whole and becomes a
 //! format failure.
 //!
-//! This is the first version of the error model (generic interface and
-//! decision errors); the collectors issue completes it.
+//! The error model: first the paper's most frequent decision error, ignoring
+//! failed execution feedback. Right after a tool call whose feedback
+//! reported `Failed` (a failed grasp, an unreachable object, a partial
+//! delivery), the policy proceeds as if it had succeeded
+//! (`World::expert_ignoring_failure`: a put with nothing held, starting the
+//! machine without a capsule, "done" after a partial delivery) with the
+//! profile's `p_ignore_failure`. Otherwise, generic interface and decision
+//! errors with `p_error`.
 
 use magma_replay::{Rng, World};
 use magma_schemas::chat::{ChatMessage, parse_raw, render_raw};
@@ -58,15 +64,21 @@ pub trait Policy: Send + Sync {
 #[derive(Clone, Debug, PartialEq)]
 pub struct Profile {
     pub name: &'static str,
-    /// Probability that a turn carries an error at all.
+    /// Probability of ignoring the failure, right after a tool call whose
+    /// execution failed; drawn first, before the generic error.
+    pub p_ignore_failure: f64,
+    /// Probability that a turn carries a generic error.
     pub p_error: f64,
-    /// Relative weights of the error kinds, in `ErrorKind::ALL` order.
+    /// Relative weights of the generic error kinds, in `ErrorKind::ALL` order.
     pub weights: [u32; 7],
 }
 
-/// The error kinds of the first version.
+/// The error kinds of the noisy oracle.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum ErrorKind {
+    /// Proceeding after a failed tool call as if it had succeeded (only
+    /// right after one; not in `ALL`, it has its own probability).
+    IgnoredFailure,
     /// Output that does not parse (truncated tool-call JSON).
     Unparseable,
     /// A tool name the interface does not have.
@@ -85,6 +97,7 @@ pub enum ErrorKind {
 }
 
 impl ErrorKind {
+    /// The generic kinds, in the order of `Profile::weights`.
     pub const ALL: [ErrorKind; 7] = [
         ErrorKind::Unparseable,
         ErrorKind::InvalidToolName,
@@ -96,20 +109,45 @@ impl ErrorKind {
     ];
 }
 
-/// Close to a weak 4B rollout policy: about one turn in five goes wrong,
-/// mostly decision errors.
-pub const SMALL: Profile = Profile { name: "small", p_error: 0.20, weights: [2, 2, 2, 2, 3, 6, 1] };
-/// Close to a 20B expert: about one turn in twenty.
-pub const LARGE: Profile = Profile { name: "large", p_error: 0.05, weights: [1, 1, 1, 1, 2, 3, 1] };
+/// Chance that the small profile ignores a failed tool call: close to the
+/// paper's weak 4B rollout policy, whose most frequent error this is.
+pub const SMALL_P_IGNORE_FAILURE: f64 = 0.5;
+/// Chance that the large profile ignores a failed tool call: close to the
+/// 20B expert, which mostly reads the feedback.
+pub const LARGE_P_IGNORE_FAILURE: f64 = 0.1;
+
+/// Close to a weak 4B rollout policy: ignores half of the failed tool calls;
+/// otherwise about one turn in five goes wrong, mostly decision errors.
+pub const SMALL: Profile =
+    Profile { name: "small", p_ignore_failure: SMALL_P_IGNORE_FAILURE, p_error: 0.20, weights: [2, 2, 2, 2, 3, 6, 1] };
+/// Close to a 20B expert: ignores one failed tool call in ten; otherwise
+/// about one turn in twenty goes wrong.
+pub const LARGE: Profile =
+    Profile { name: "large", p_ignore_failure: LARGE_P_IGNORE_FAILURE, p_error: 0.05, weights: [1, 1, 1, 1, 2, 3, 1] };
 
 pub struct NoisyOracle {
     pub profile: Profile,
 }
 
 impl NoisyOracle {
+    /// The error of one sample, if any: ignoring the failure first (only
+    /// right after a failed call, so other states draw as before), then
+    /// the generic kinds.
+    pub fn kind(&self, after_failure: bool, rng: &mut Rng) -> Option<ErrorKind> {
+        if after_failure && rng.chance(self.profile.p_ignore_failure) {
+            return Some(ErrorKind::IgnoredFailure);
+        }
+        if rng.chance(self.profile.p_error) {
+            let k = rng.weighted(&self.profile.weights).expect("weights are positive");
+            return Some(ErrorKind::ALL[k]);
+        }
+        None
+    }
+
     fn err(&self, kind: ErrorKind, req: &PolicyRequest<'_>, expert: &Action, rng: &mut Rng) -> Action {
         let call = expert.tool_call().cloned();
         match kind {
+            ErrorKind::IgnoredFailure => req.world.expert_ignoring_failure().unwrap_or_else(|| expert.clone()),
             ErrorKind::Unparseable => {
                 let raw = render_raw(expert);
                 let cut = raw.len() * 2 / 3;
@@ -180,14 +218,14 @@ impl Policy for NoisyOracle {
 
     fn sample(&self, req: &PolicyRequest<'_>, n: usize, seed: u64) -> Vec<Sample> {
         let expert = req.world.expert_action();
+        let ignoring = req.world.expert_ignoring_failure();
         (0..n)
             .map(|i| {
                 let mut rng = Rng::derived(seed, "sample", i as u64);
-                let action = if rng.chance(self.profile.p_error) {
-                    let k = rng.weighted(&self.profile.weights).expect("weights are positive");
-                    self.err(ErrorKind::ALL[k], req, &expert, &mut rng)
-                } else {
-                    expert.clone()
+                let kind = self.kind(ignoring.is_some(), &mut rng);
+                let action = match kind {
+                    None => expert.clone(),
+                    Some(k) => self.err(k, req, &expert, &mut rng),
                 };
                 Sample::from_raw(render_raw(&action))
             })
@@ -201,5 +239,81 @@ pub fn parse_policy(spec: &str) -> Result<Box<dyn Policy>> {
         "noisy-oracle:small" => Ok(Box::new(NoisyOracle { profile: SMALL })),
         "noisy-oracle:large" => Ok(Box::new(NoisyOracle { profile: LARGE })),
         other => Err(Error::Usage(format!("unknown policy {other:?} (known: noisy-oracle:small, noisy-oracle:large)"))),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use magma_replay::testing::generated;
+    use magma_schemas::{FeedbackStatus, ScenarioId};
+
+    use super::*;
+
+    /// Samples drawn at each state in the rate tests.
+    const SAMPLES: usize = 1000;
+
+    /// The first state of a generated Color Sorting task right after the
+    /// expert's take failed (`grasp_failed`).
+    fn after_failed_grasp() -> World {
+        for seed in 0..100 {
+            let mut w = World::new(generated(ScenarioId::ColorSorting, seed, None, 20));
+            while !w.done() {
+                let out = w.step(&w.expert_action());
+                let fb = out.feedback.filter(|_| out.closed.is_none());
+                if fb.is_some_and(|f| f.status == FeedbackStatus::Failed && f.code == "grasp_failed") {
+                    return w;
+                }
+            }
+        }
+        panic!("no failed grasp over 100 seeds");
+    }
+
+    /// How many of `SAMPLES` samples are the ignoring move, and how many
+    /// draws `kind` tags `IgnoredFailure`, for `profile` at `world`.
+    fn ignored(profile: Profile, world: &World, seed: u64) -> (usize, usize) {
+        let policy = NoisyOracle { profile };
+        let tools = world.spec().surface_tools();
+        let req = PolicyRequest { world, messages: &[], tools: &tools };
+        let ignoring = world.expert_ignoring_failure().map(|a| parse_raw(&render_raw(&a)).expect("renders"));
+        let samples = policy.sample(&req, SAMPLES, seed);
+        let as_action = samples.iter().filter(|s| Some(&s.action) == ignoring.as_ref()).count();
+        let tagged = (0..SAMPLES)
+            .filter(|i| {
+                let mut rng = Rng::derived(seed, "sample", *i as u64);
+                policy.kind(ignoring.is_some(), &mut rng) == Some(ErrorKind::IgnoredFailure)
+            })
+            .count();
+        (as_action, tagged)
+    }
+
+    #[test]
+    fn small_profile_ignores_about_half_of_the_failed_calls() {
+        let w = after_failed_grasp();
+        let a = w.expert_ignoring_failure().expect("a failed grasp can be ignored");
+        let name = a.tool_call().map(|c| c.name.clone()).expect("a call");
+        let tool = w.spec().interface().tools.iter().find(|t| t.name == name).expect("a surface tool");
+        assert_eq!(tool.canonical, "put_to_box");
+        assert!(!w.valid(&a));
+        let (as_action, tagged) = ignored(SMALL, &w, 7);
+        // Seeded: exact counts. About SMALL_P_IGNORE_FAILURE * SAMPLES are
+        // tagged; one generic wrong call happens to be the same put.
+        assert_eq!((as_action, tagged), (523, 522));
+        assert!((tagged as f64 / SAMPLES as f64 - SMALL_P_IGNORE_FAILURE).abs() < 0.05);
+        assert!(as_action >= tagged);
+    }
+
+    #[test]
+    fn large_profile_ignores_about_one_failed_call_in_ten() {
+        let w = after_failed_grasp();
+        let (_, tagged) = ignored(LARGE, &w, 7);
+        assert_eq!(tagged, 98);
+        assert!((tagged as f64 / SAMPLES as f64 - LARGE_P_IGNORE_FAILURE).abs() < 0.03);
+    }
+
+    #[test]
+    fn no_ignoring_without_a_failed_call() {
+        let w = World::new(generated(ScenarioId::ColorSorting, 0, None, 20));
+        assert!(w.expert_ignoring_failure().is_none());
+        assert_eq!(ignored(SMALL, &w, 7), (0, 0));
     }
 }

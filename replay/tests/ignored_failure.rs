@@ -15,10 +15,11 @@ use magma_schemas::{Action, FailureClass, FeedbackStatus, ScenarioId};
 /// Seeds searched for a failed expert call.
 const SEEDS: std::ops::Range<u64> = 0..200;
 
-/// A state right after the expert's call failed with `code`, with the stage
-/// index and the number of steps taken in it; searched over generated tasks
-/// (identity interface, so surface names are canonical). Along the way,
-/// checks that no successful call offers an ignoring move.
+/// The seed and the state right after the expert's call failed with `code`
+/// (the stage still open), searched over generated tasks (identity
+/// interface, so surface names are canonical). Along the way, checks that
+/// no step without a `Failed` report (ok, silent, error) offers an ignoring
+/// move.
 fn failed_state(scenario: ScenarioId, variant: Option<&str>, steps_cap: u32, code: &str) -> (u64, World) {
     for seed in SEEDS {
         let spec = Arc::new(generated(scenario, seed, variant, steps_cap).with_identity_interface());

@@ -259,7 +259,7 @@ impl<S: Scenario> Episode<S> {
     /// step was a tool call whose feedback reported `Failed`.
     pub fn expert_ignoring_failure(&self) -> Option<ExpertMove> {
         let last = self.trace.last()?;
-        if last.call.is_none() || !last.feedback.as_ref().is_some_and(|f| f.status == FeedbackStatus::Failed) {
+        if last.call.is_none() || last.feedback.as_ref().is_none_or(|f| f.status != FeedbackStatus::Failed) {
             return None;
         }
         S::expert_ignoring_failure(&self.world, &self.goal, &self.perts)

@@ -139,7 +139,13 @@ fn faulty(s: &StageStep<'_>) -> bool {
 /// A valid step whose execution failed (a failed grasp, an unreachable
 /// object): not a decision error in itself.
 fn execution_failed(s: &StageStep<'_>) -> bool {
-    s.outcome.valid && s.outcome.feedback.as_ref().is_some_and(|f| f.status == FeedbackStatus::Failed)
+    s.outcome.valid && executed_and_failed(s)
+}
+
+/// The step's tool call ran and its execution failed, valid or not: the
+/// state after it is off-nominal, and a recovery can react from there.
+fn executed_and_failed(s: &StageStep<'_>) -> bool {
+    s.outcome.feedback.as_ref().is_some_and(|f| f.status == FeedbackStatus::Failed)
 }
 
 fn feedback_text(s: &StageStep<'_>) -> String {
@@ -250,7 +256,11 @@ impl Coach for OracleCoach {
         let l = (diagnosis.step as usize).min(stage.steps.len() - 1);
         let s = &stage.steps[l];
         let mut out = vec![Proposal { kind: CandidateKind::Correction, action: s.parent.world.expert_action() }];
-        if execution_failed(s) && s.outcome.closed.is_none() {
+        // A recovery reacts from the off-nominal state the step left (paper
+        // §4: `a~^{l+1}` inserted after `a^l`), whether `a^l` was a valid
+        // grasp that failed or a put that ignored that failure; re-execution
+        // decides whether reacting late still completes the stage.
+        if executed_and_failed(s) && s.outcome.closed.is_none() {
             out.push(Proposal { kind: CandidateKind::Recovery, action: s.child.world.expert_action() });
         }
         for p in &mut out {

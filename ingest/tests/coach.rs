@@ -83,6 +83,10 @@ fn failed_grasp_then_put(sink: &mut VecSink) -> (Played, Vec<magma_schemas::Tool
         let put = Action::call("", "put_to_box", json!({ "color": color }));
         let done = Action::text("Done.");
         let played = play(&mut tr, store, &[get, take, put, done]);
+        // Skip stages whose missing-feedback perturbation hides the put's report.
+        if played[2].2.feedback.as_ref().is_none_or(|f| f.code != "empty_gripper") {
+            continue;
+        }
         assert_eq!(played[1].2.feedback.as_ref().unwrap().code, "grasp_failed", "seed {seed}");
         assert!(played[1].2.valid, "the grasp decision was right");
         assert!(!played[2].2.valid, "placing after the failed grasp is the decision error");
@@ -106,11 +110,16 @@ fn the_coach_blames_the_put_that_ignored_a_failed_grasp_and_proposes_another_gra
     assert_eq!(d.step, 2, "the put after the failed take is the faulty decision: {d:?}");
     assert!(d.diagnosis.contains("ignored"), "{}", d.diagnosis);
     let props = coach.propose(&stage, &d, 1);
-    assert_eq!(props.len(), 1, "the put was invalid: a correction, no recovery: {props:?}");
     assert_eq!(props[0].kind, CandidateKind::Correction);
     assert_eq!(call_name(&props[0].action), Some("take_object_per_id"), "a grasp retry: {:?}", props[0]);
     // The correction is valid where it is executed: the parent of the put.
     assert!(played[2].0.world.valid(&props[0].action));
+    // The put ran and failed (empty gripper): a recovery reacts after it,
+    // with another grasp from the state the put left.
+    assert_eq!(props.len(), 2, "a correction and a recovery: {props:?}");
+    assert_eq!(props[1].kind, CandidateKind::Recovery);
+    assert_eq!(call_name(&props[1].action), Some("take_object_per_id"), "{:?}", props[1]);
+    assert!(played[2].3.world.valid(&props[1].action));
 }
 
 #[test]

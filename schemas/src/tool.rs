@@ -66,7 +66,23 @@ pub struct ToolSpec {
     pub params: Vec<ParamSpec>,
 }
 
+impl ParamSpec {
+    /// A required argument.
+    pub fn required(name: &str, ty: ParamType, description: &str) -> ParamSpec {
+        ParamSpec { name: name.into(), ty, required: true, description: description.into() }
+    }
+
+    /// An optional argument (`Optional[...]`).
+    pub fn optional(name: &str, ty: ParamType, description: &str) -> ParamSpec {
+        ParamSpec { name: name.into(), ty, required: false, description: description.into() }
+    }
+}
+
 impl ToolSpec {
+    pub fn new(name: &str, description: &str, params: Vec<ParamSpec>) -> ToolSpec {
+        ToolSpec { name: name.into(), description: description.into(), params }
+    }
+
     /// The Python-like signature the paper prints, e.g. `take(name : str)`.
     pub fn signature(&self) -> String {
         let params: Vec<String> = self

@@ -417,32 +417,21 @@ impl Scenario for ColorSorting {
 
     fn tools() -> Vec<ToolSpec> {
         vec![
-            ToolSpec {
-                name: GET.into(),
-                description: "Detect the cubes on the table and in the boxes: their ids, colors and where they are."
-                    .into(),
-                params: vec![],
-            },
-            ToolSpec {
-                name: TAKE.into(),
-                description: "Grasp the cube with the given id and hold it.".into(),
-                params: vec![ParamSpec {
-                    name: "name".into(),
-                    ty: ParamType::Str,
-                    required: true,
-                    description: "Id of the cube to grasp.".into(),
-                }],
-            },
-            ToolSpec {
-                name: PUT.into(),
-                description: "Put the held cube into the box of the given color.".into(),
-                params: vec![ParamSpec {
-                    name: "color".into(),
-                    ty: ParamType::Str,
-                    required: true,
-                    description: "Color of the target box.".into(),
-                }],
-            },
+            ToolSpec::new(
+                GET,
+                "Detect the cubes on the table and in the boxes: their ids, colors and where they are.",
+                vec![],
+            ),
+            ToolSpec::new(
+                TAKE,
+                "Grasp the cube with the given id and hold it.",
+                vec![ParamSpec::required("name", ParamType::Str, "Id of the cube to grasp.")],
+            ),
+            ToolSpec::new(
+                PUT,
+                "Put the held cube into the box of the given color.",
+                vec![ParamSpec::required("color", ParamType::Str, "Color of the target box.")],
+            ),
         ]
     }
 

@@ -221,31 +221,19 @@ impl Scenario for Delivery {
     type Goal = Goal;
 
     fn tools() -> Vec<ToolSpec> {
-        vec![ToolSpec {
-            name: TOOL.into(),
-            description: "Launch one packing cycle that picks every product of the recipe for a manufacturing order."
-                .into(),
-            params: vec![
-                ParamSpec {
-                    name: "manufacturing_order".into(),
-                    ty: ParamType::Str,
-                    required: true,
-                    description: "Manufacturing order id, e.g. MO-1042.".into(),
-                },
-                ParamSpec {
-                    name: "recipe".into(),
-                    ty: ParamType::ListStr,
-                    required: true,
-                    description: "Products to pack in this cycle.".into(),
-                },
-                ParamSpec {
-                    name: "delivery_number".into(),
-                    ty: ParamType::Int,
-                    required: false,
-                    description: "How many deliveries to pack, when the order states it.".into(),
-                },
+        vec![ToolSpec::new(
+            TOOL,
+            "Launch one packing cycle that picks every product of the recipe for a manufacturing order.",
+            vec![
+                ParamSpec::required("manufacturing_order", ParamType::Str, "Manufacturing order id, e.g. MO-1042."),
+                ParamSpec::required("recipe", ParamType::ListStr, "Products to pack in this cycle."),
+                ParamSpec::optional(
+                    "delivery_number",
+                    ParamType::Int,
+                    "How many deliveries to pack, when the order states it.",
+                ),
             ],
-        }]
+        )]
     }
 
     fn attribute_names() -> &'static [&'static str] {

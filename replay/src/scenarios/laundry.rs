@@ -402,26 +402,13 @@ impl Scenario for Laundry {
 
     fn tools() -> Vec<ToolSpec> {
         vec![
-            ToolSpec {
-                name: TAKE.into(),
-                description: "Grasp the named cloth or detergent bottle.".into(),
-                params: vec![ParamSpec {
-                    name: "name".into(),
-                    ty: ParamType::Str,
-                    required: true,
-                    description: "Name of the item to take.".into(),
-                }],
-            },
-            ToolSpec {
-                name: DROP.into(),
-                description: "Drop the held item into the washing machine.".into(),
-                params: vec![],
-            },
-            ToolSpec {
-                name: WASH.into(),
-                description: "Wash everything in the washing machine; it is emptied afterwards.".into(),
-                params: vec![],
-            },
+            ToolSpec::new(
+                TAKE,
+                "Grasp the named cloth or detergent bottle.",
+                vec![ParamSpec::required("name", ParamType::Str, "Name of the item to take.")],
+            ),
+            ToolSpec::new(DROP, "Drop the held item into the washing machine.", vec![]),
+            ToolSpec::new(WASH, "Wash everything in the washing machine; it is emptied afterwards.", vec![]),
         ]
     }
 

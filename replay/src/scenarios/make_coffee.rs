@@ -365,38 +365,25 @@ impl Scenario for MakeCoffee {
     type Goal = Goal;
 
     fn tools() -> Vec<ToolSpec> {
-        let param = |name: &str, description: &str| ParamSpec {
-            name: name.into(),
-            ty: ParamType::Str,
-            required: true,
-            description: description.into(),
-        };
+        let param = |name: &str, description: &str| ParamSpec::required(name, ParamType::Str, description);
         vec![
-            ToolSpec {
-                name: START_MACHINE.into(),
-                description: "Start the coffee machine: brews the loaded capsule into the mug.".into(),
-                params: vec![],
-            },
-            ToolSpec {
-                name: LOAD_CAPSULE.into(),
-                description: "Take a capsule of the given pod from the rack and load it into the machine.".into(),
-                params: vec![param("pod", "The pod (coffee type) to load.")],
-            },
-            ToolSpec {
-                name: PLACE_MUG.into(),
-                description: "Place an empty mug under the machine's spout.".into(),
-                params: vec![],
-            },
-            ToolSpec {
-                name: GET_TEAM_NAME.into(),
-                description: "Ask the registry which team a person belongs to.".into(),
-                params: vec![param("name", "The person's name.")],
-            },
-            ToolSpec {
-                name: GET_TEAM_MEMBERS.into(),
-                description: "Ask the registry for the members of a team.".into(),
-                params: vec![param("team_name", "The team's name.")],
-            },
+            ToolSpec::new(START_MACHINE, "Start the coffee machine: brews the loaded capsule into the mug.", vec![]),
+            ToolSpec::new(
+                LOAD_CAPSULE,
+                "Take a capsule of the given pod from the rack and load it into the machine.",
+                vec![param("pod", "The pod (coffee type) to load.")],
+            ),
+            ToolSpec::new(PLACE_MUG, "Place an empty mug under the machine's spout.", vec![]),
+            ToolSpec::new(
+                GET_TEAM_NAME,
+                "Ask the registry which team a person belongs to.",
+                vec![param("name", "The person's name.")],
+            ),
+            ToolSpec::new(
+                GET_TEAM_MEMBERS,
+                "Ask the registry for the members of a team.",
+                vec![param("team_name", "The team's name.")],
+            ),
         ]
     }
 

@@ -202,16 +202,11 @@ impl Scenario for PressButton {
     type Goal = Goal;
 
     fn tools() -> Vec<ToolSpec> {
-        vec![ToolSpec {
-            name: TOOL.into(),
-            description: "Press the button with the given id.".into(),
-            params: vec![ParamSpec {
-                name: "id".into(),
-                ty: ParamType::Str,
-                required: true,
-                description: "Id of the button to press.".into(),
-            }],
-        }]
+        vec![ToolSpec::new(
+            TOOL,
+            "Press the button with the given id.",
+            vec![ParamSpec::required("id", ParamType::Str, "Id of the button to press.")],
+        )]
     }
 
     fn attribute_names() -> &'static [&'static str] {

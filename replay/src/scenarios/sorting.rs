@@ -539,31 +539,17 @@ impl Scenario for Sorting {
 
     fn tools() -> Vec<ToolSpec> {
         vec![
-            ToolSpec {
-                name: DETECT.into(),
-                description: "Detect the objects currently visible on the table, with their categories.".into(),
-                params: vec![],
-            },
-            ToolSpec {
-                name: TAKE.into(),
-                description: "Grasp the named object from the table.".into(),
-                params: vec![ParamSpec {
-                    name: "name".into(),
-                    ty: ParamType::Str,
-                    required: true,
-                    description: "Name of a detected object.".into(),
-                }],
-            },
-            ToolSpec {
-                name: PUT.into(),
-                description: "Put the held object into the named container.".into(),
-                params: vec![ParamSpec {
-                    name: "target".into(),
-                    ty: ParamType::Str,
-                    required: true,
-                    description: "Name of the container.".into(),
-                }],
-            },
+            ToolSpec::new(DETECT, "Detect the objects currently visible on the table, with their categories.", vec![]),
+            ToolSpec::new(
+                TAKE,
+                "Grasp the named object from the table.",
+                vec![ParamSpec::required("name", ParamType::Str, "Name of a detected object.")],
+            ),
+            ToolSpec::new(
+                PUT,
+                "Put the held object into the named container.",
+                vec![ParamSpec::required("target", ParamType::Str, "Name of the container.")],
+            ),
         ]
     }
 

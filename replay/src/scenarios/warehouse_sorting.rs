@@ -344,36 +344,25 @@ impl Scenario for WarehouseSorting {
 
     fn tools() -> Vec<ToolSpec> {
         vec![
-            ToolSpec {
-                name: TOOL_CYCLE.into(),
-                description: "Launch one sorting cycle that sends each listed object to its area.".into(),
-                params: vec![ParamSpec {
-                    name: "assignment".into(),
-                    ty: ParamType::DictStr,
-                    required: true,
-                    description: "Map from object name to target area name.".into(),
-                }],
-            },
-            ToolSpec {
-                name: TOOL_ADD.into(),
-                description: "Add a target area to the sorting cell.".into(),
-                params: vec![ParamSpec {
-                    name: "name".into(),
-                    ty: ParamType::Str,
-                    required: true,
-                    description: "Name of the new area.".into(),
-                }],
-            },
-            ToolSpec {
-                name: TOOL_REMOVE.into(),
-                description: "Remove a target area from the sorting cell.".into(),
-                params: vec![ParamSpec {
-                    name: "name".into(),
-                    ty: ParamType::Str,
-                    required: true,
-                    description: "Name of the area to remove.".into(),
-                }],
-            },
+            ToolSpec::new(
+                TOOL_CYCLE,
+                "Launch one sorting cycle that sends each listed object to its area.",
+                vec![ParamSpec::required(
+                    "assignment",
+                    ParamType::DictStr,
+                    "Map from object name to target area name.",
+                )],
+            ),
+            ToolSpec::new(
+                TOOL_ADD,
+                "Add a target area to the sorting cell.",
+                vec![ParamSpec::required("name", ParamType::Str, "Name of the new area.")],
+            ),
+            ToolSpec::new(
+                TOOL_REMOVE,
+                "Remove a target area from the sorting cell.",
+                vec![ParamSpec::required("name", ParamType::Str, "Name of the area to remove.")],
+            ),
         ]
     }
 

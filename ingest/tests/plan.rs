@@ -1,0 +1,40 @@
+//! `data/plans/paper-180.toml` is the paper's protocol table: 180 tasks in
+//! ten blocks with their target-step caps, and every task instance builds.
+
+use magma_ingest::plan::Plan;
+use magma_replay::Data;
+
+const PAPER_180: &str = include_str!("../../data/plans/paper-180.toml");
+
+#[test]
+fn the_paper_plan_is_the_protocol_table_and_every_task_builds() {
+    let plan = Plan::parse("data/plans/paper-180.toml", PAPER_180).unwrap();
+    assert_eq!(plan.name, "paper-180");
+    let expected: &[(&str, &str, Option<&str>, u32, u32)] = &[
+        ("warehouse_simple", "warehouse_sorting", Some("simple"), 7, 12),
+        ("warehouse_forbidden", "warehouse_sorting", Some("forbidden"), 8, 12),
+        ("warehouse_category", "warehouse_sorting", Some("category"), 15, 12),
+        ("coffee", "make_coffee", None, 15, 20),
+        ("coffee_team", "make_coffee", Some("team"), 15, 20),
+        ("delivery", "delivery", None, 30, 12),
+        ("color_sorting", "color_sorting", None, 25, 20),
+        ("color_sorting_clean_table", "color_sorting", Some("clean_table"), 5, 15),
+        ("laundry", "laundry", None, 30, 20),
+        ("press_buttons", "press_button", None, 30, 20),
+    ];
+    let got: Vec<(&str, &str, Option<&str>, u32, u32)> = plan
+        .blocks
+        .iter()
+        .map(|b| (b.name.as_str(), b.scenario.as_str(), b.variant.as_deref(), b.tasks, b.steps_cap))
+        .collect();
+    assert_eq!(got, expected);
+    assert!(plan.blocks.iter().all(|b| b.preset.is_none()));
+    let tasks = plan.tasks();
+    assert_eq!(tasks.len(), 180);
+    let data = Data::embedded();
+    for t in &tasks {
+        let spec = t.spec(0, true, data).unwrap_or_else(|e| panic!("task {} ({}): {e}", t.index, t.block));
+        assert_eq!(spec.scenario(), t.scenario, "task {}", t.index);
+        assert!(spec.stages_len() > 0, "task {}", t.index);
+    }
+}

@@ -64,7 +64,7 @@ enum Command {
         lake: PathBuf,
         #[arg(long)]
         run: String,
-        /// The collector (this build: rollout, magma-gen).
+        /// The collector (this build: rollout, magma-gen, best-of-n).
         #[arg(long)]
         collector: String,
         /// B: policy samples per expanded state (magma-gen).

@@ -117,6 +117,12 @@ impl<'r, 's> TaskRun<'r, 's> {
     /// `n` policy samples in `node`, each logged as a model call.
     pub fn sample(&mut self, node: &NodeRef, n: usize) -> Result<Vec<(Sample, u64)>> {
         let seed = derive_seed(self.run_seed, "policy", node.id);
+        self.sample_seeded(node, n, seed)
+    }
+
+    /// `n` policy samples in `node` drawn with `seed` (a retry from a node
+    /// already sampled), each logged as a model call.
+    pub fn sample_seeded(&mut self, node: &NodeRef, n: usize, seed: u64) -> Result<Vec<(Sample, u64)>> {
         let req = PolicyRequest { world: &node.world, messages: &node.messages, tools: &self.tools };
         let samples = self.policy.sample(&req, n, seed);
         let request = json!({

@@ -14,6 +14,7 @@ use magma_schemas::events::{EVENTS_VERSION, Event, RunStarted};
 use rayon::prelude::*;
 use serde_json::{Value, json};
 
+use crate::baselines::{BEST_OF_N, collect_best_of_n};
 use crate::batch::{BatchWriter, EventSink};
 use crate::coach::{COACHES, OracleCoach, parse_coach};
 use crate::collect::{TaskRun, collect_rollout};
@@ -29,7 +30,7 @@ pub const BATCH_TASKS: usize = 8;
 /// Bound on `--jobs`.
 pub const JOBS_MAX: usize = 256;
 /// The collectors this build has.
-pub const COLLECTORS: &[&str] = &["rollout", "magma-gen"];
+pub const COLLECTORS: &[&str] = &["rollout", "magma-gen", "best-of-n"];
 
 /// The coach a collector uses when `--coach` is not given.
 pub fn default_coach(collector: &str) -> &'static str {
@@ -77,6 +78,9 @@ impl GenConfig {
         if self.collector == "magma-gen" {
             v["limits"] = limits_json();
         }
+        if self.collector == "best-of-n" {
+            v["best_of_n"] = json!(BEST_OF_N);
+        }
         v
     }
 
@@ -98,6 +102,12 @@ impl GenConfig {
         if self.collector == "rollout" && (self.branching != 1 || self.coach != "none") {
             return Err(Error::Usage(
                 "the rollout collector takes neither --branching (it is 1) nor a coach (--coach none)".into(),
+            ));
+        }
+        if self.collector == "best-of-n" && (self.branching != 1 || self.coach != "none") {
+            return Err(Error::Usage(
+                "the best-of-n collector takes neither --branching (it retries instead) nor a coach (--coach none)"
+                    .into(),
             ));
         }
         Ok(())
@@ -205,6 +215,9 @@ pub fn run_collection(
                     match cfg.collector.as_str() {
                         "magma-gen" => {
                             iv += collect_magma_gen(&mut tr, t, cfg.branching, coach.as_deref())?.interventions;
+                        }
+                        "best-of-n" => {
+                            collect_best_of_n(&mut tr, t)?;
                         }
                         _ => collect_rollout(&mut tr, t)?,
                     }

@@ -3,6 +3,7 @@
 //! commits that survive SIGKILL, resume, rebuild, check, and replay of any
 //! node from the log.
 
+pub mod baselines;
 pub mod batch;
 pub mod check;
 pub mod coach;

@@ -1,0 +1,85 @@
+//! The baseline collectors of the paper's Appendix "Baseline
+//! Implementations" that re-execute in the simulator without a coach.
+//!
+//! - `best-of-n` (Best-of-N Distillation): per stage, the policy runs from
+//!   the stage-start node until the stage closes; when it fails, generation
+//!   restarts from the beginning of that subgoal (the same stage-start node:
+//!   a clone of its `World`, so the stage's fixed perturbations hold) up to
+//!   `BEST_OF_N` attempts in all. The first action of every retry has origin
+//!   `Retry`, and each retry samples with its own seed (derived from the
+//!   node's policy seed and the attempt), so attempts differ. The task
+//!   continues from the first successful attempt's leaf (the successful
+//!   prefix is kept); when every attempt of a stage fails, the task stops
+//!   there and its later subgoals are not received. Every attempt is a
+//!   rollout from the stage-start node to its leaf.
+//!
+//! The policy is `--policy` (`noisy-oracle:large` for the expert
+//! variant, `noisy-oracle:small` for on-policy best-of-n).
+
+use magma_replay::rng::derive_seed;
+use magma_schemas::events::Origin;
+
+use crate::collect::{NodeRef, TaskRun};
+use crate::error::Result;
+use crate::plan::PlannedTask;
+
+/// Attempts per subgoal in `best-of-n` (the first plus up to nine retries).
+pub const BEST_OF_N: u32 = 10;
+
+/// What `best-of-n` did for one task.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct BestOfNReport {
+    /// Per stage reached: (stage, attempts, whether one succeeded).
+    pub stages: Vec<(u32, u32, bool)>,
+    /// Attempts after the first, over all stages.
+    pub retries: u64,
+}
+
+/// One attempt of a stage from `start`: the policy until the stage closes.
+/// Returns the leaf and whether the stage succeeded; emits the rollout.
+fn attempt(tr: &mut TaskRun<'_, '_>, start: &NodeRef, k: u32) -> Result<(NodeRef, bool)> {
+    let mut cur = start.clone();
+    let mut edges = Vec::new();
+    loop {
+        let (sample, call) = if cur.id == start.id && k > 0 {
+            let seed = derive_seed(derive_seed(tr.run_seed, "policy", start.id), "retry", k as u64);
+            tr.sample_seeded(&cur, 1, seed)?.remove(0)
+        } else {
+            tr.sample(&cur, 1)?.remove(0)
+        };
+        let origin = if cur.id == start.id && k > 0 { Origin::Retry } else { Origin::PolicySample };
+        let (child, outcome) = tr.step(&cur, &sample.raw, &sample.action, origin, Some(call))?;
+        edges.push((cur.id, child.id));
+        if let Some(v) = outcome.closed {
+            tr.rollout(start.id, &edges, child.id, &v)?;
+            return Ok((child, v.success));
+        }
+        cur = child;
+    }
+}
+
+/// The `best-of-n` collector on one task.
+pub fn collect_best_of_n(tr: &mut TaskRun<'_, '_>, planned: &PlannedTask) -> Result<BestOfNReport> {
+    let mut report = BestOfNReport::default();
+    let mut start = tr.start(planned)?;
+    while !start.world.done() {
+        let stage = start.world.stage();
+        let mut next = None;
+        let mut k = 0;
+        while k < BEST_OF_N && next.is_none() {
+            let (leaf, success) = attempt(tr, &start, k)?;
+            if success {
+                next = Some(leaf);
+            }
+            k += 1;
+        }
+        report.retries += (k - 1) as u64;
+        report.stages.push((stage, k, next.is_some()));
+        let Some(leaf) = next else { break };
+        if !leaf.world.done() {
+            tr.stage_started(&leaf)?;
+        }
+        start = leaf;
+    }
+    Ok(report)
+}

@@ -64,10 +64,10 @@ enum Command {
         lake: PathBuf,
         #[arg(long)]
         run: String,
-        /// The collector (this build: rollout, magma-gen, best-of-n).
+        /// The collector (this build: rollout, magma-gen, best-of-n, expert, no-coach).
         #[arg(long)]
         collector: String,
-        /// B: policy samples per expanded state (magma-gen).
+        /// B: policy samples per expanded state (magma-gen, no-coach; expert when > 1).
         #[arg(long, default_value_t = 1)]
         branching: u32,
         /// The coach: oracle or none (default: oracle for magma-gen, none otherwise).

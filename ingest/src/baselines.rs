@@ -12,15 +12,23 @@
 //!   prefix is kept); when every attempt of a stage fails, the task stops
 //!   there and its later subgoals are not received. Every attempt is a
 //!   rollout from the stage-start node to its leaf.
+//! - `expert` (Expert Rollout Distillation): with `B = 1`, one rollout per
+//!   task, stopping at the first failed stage, like `rollout` (keeping only
+//!   successful rollouts is a selection done later over the lake; the lake
+//!   keeps everything); with `B > 1`, the `magma-gen` expansion control
+//!   (release, relaxation, bounds) with the coach off.
+//! - `no-coach` (the "No Coaching" ablation): `magma-gen` without a coach,
+//!   whatever `--coach` says (`run.json` records `coach = "none"`).
 //!
-//! The policy is `--policy` (`noisy-oracle:large` for the expert
-//! variant, `noisy-oracle:small` for on-policy best-of-n).
+//! The policy is `--policy` (`noisy-oracle:large` for `expert` and
+//! the expert best-of-n variant, `noisy-oracle:small` for on-policy best-of-n).
 
 use magma_replay::rng::derive_seed;
 use magma_schemas::events::Origin;
 
-use crate::collect::{NodeRef, TaskRun};
+use crate::collect::{NodeRef, TaskRun, collect_rollout};
 use crate::error::Result;
+use crate::magma_gen::{TreeReport, collect_magma_gen};
 use crate::plan::PlannedTask;
 
 /// Attempts per subgoal in `best-of-n` (the first plus up to nine retries).
@@ -82,4 +90,18 @@ pub fn collect_best_of_n(tr: &mut TaskRun<'_, '_>, planned: &PlannedTask) -> Res
         start = leaf;
     }
     Ok(report)
+}
+/// The `expert` collector on one task: `B = 1` is one rollout; `B > 1` the
+/// magma-gen tree without a coach.
+pub fn collect_expert(tr: &mut TaskRun<'_, '_>, planned: &PlannedTask, branching: u32) -> Result<TreeReport> {
+    if branching <= 1 {
+        collect_rollout(tr, planned)?;
+        return Ok(TreeReport::default());
+    }
+    collect_magma_gen(tr, planned, branching, None)
+}
+
+/// The `no-coach` ablation on one task: magma-gen without a coach.
+pub fn collect_no_coach(tr: &mut TaskRun<'_, '_>, planned: &PlannedTask, branching: u32) -> Result<TreeReport> {
+    collect_magma_gen(tr, planned, branching, None)
 }

@@ -14,7 +14,7 @@ use magma_schemas::events::{EVENTS_VERSION, Event, RunStarted};
 use rayon::prelude::*;
 use serde_json::{Value, json};
 
-use crate::baselines::{BEST_OF_N, collect_best_of_n};
+use crate::baselines::{BEST_OF_N, collect_best_of_n, collect_expert, collect_no_coach};
 use crate::batch::{BatchWriter, EventSink};
 use crate::coach::{COACHES, OracleCoach, parse_coach};
 use crate::collect::{TaskRun, collect_rollout};
@@ -30,7 +30,7 @@ pub const BATCH_TASKS: usize = 8;
 /// Bound on `--jobs`.
 pub const JOBS_MAX: usize = 256;
 /// The collectors this build has.
-pub const COLLECTORS: &[&str] = &["rollout", "magma-gen", "best-of-n"];
+pub const COLLECTORS: &[&str] = &["rollout", "magma-gen", "best-of-n", "expert", "no-coach"];
 
 /// The coach a collector uses when `--coach` is not given.
 pub fn default_coach(collector: &str) -> &'static str {
@@ -75,13 +75,33 @@ impl GenConfig {
         if self.coach == "oracle" {
             v["coach_params"] = OracleCoach::default().params();
         }
-        if self.collector == "magma-gen" {
+        if self.uses_tree() {
             v["limits"] = limits_json();
         }
         if self.collector == "best-of-n" {
             v["best_of_n"] = json!(BEST_OF_N);
         }
         v
+    }
+
+    /// Whether the collector runs the magma-gen expansion control.
+    pub fn uses_tree(&self) -> bool {
+        match self.collector.as_str() {
+            "magma-gen" | "no-coach" => true,
+            "expert" => self.branching > 1,
+            _ => false,
+        }
+    }
+
+    /// The settings the run actually uses: `no-coach` runs without a coach
+    /// whatever `--coach` says. Validates first.
+    pub fn effective(&self) -> Result<GenConfig> {
+        self.validate()?;
+        let mut cfg = self.clone();
+        if cfg.collector == "no-coach" {
+            cfg.coach = "none".into();
+        }
+        Ok(cfg)
     }
 
     /// Checks the flags together; one-line usage errors.
@@ -102,6 +122,12 @@ impl GenConfig {
         if self.collector == "rollout" && (self.branching != 1 || self.coach != "none") {
             return Err(Error::Usage(
                 "the rollout collector takes neither --branching (it is 1) nor a coach (--coach none)".into(),
+            ));
+        }
+        if self.collector == "expert" && self.coach != "none" {
+            return Err(Error::Usage(
+                "the expert collector takes no coach (--coach none); it is the tree without one at --branching > 1"
+                    .into(),
             ));
         }
         if self.collector == "best-of-n" && (self.branching != 1 || self.coach != "none") {
@@ -138,7 +164,7 @@ pub fn run_collection(
     resume: bool,
     progress: &(dyn Fn(u32, u32) + Sync),
 ) -> Result<GenReport> {
-    cfg.validate()?;
+    let cfg = &cfg.effective()?;
     if jobs == 0 || jobs > JOBS_MAX {
         return Err(Error::Usage(format!("--jobs must be 1..={JOBS_MAX}")));
     }
@@ -218,6 +244,12 @@ pub fn run_collection(
                         }
                         "best-of-n" => {
                             collect_best_of_n(&mut tr, t)?;
+                        }
+                        "expert" => {
+                            iv += collect_expert(&mut tr, t, cfg.branching)?.interventions;
+                        }
+                        "no-coach" => {
+                            iv += collect_no_coach(&mut tr, t, cfg.branching)?.interventions;
                         }
                         _ => collect_rollout(&mut tr, t)?,
                     }

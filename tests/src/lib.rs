@@ -55,6 +55,25 @@ pub fn digests(root: &Path) -> std::collections::BTreeMap<String, String> {
     out
 }
 
+/// A fresh, empty scratch directory for test `suite`'s `name`, unique to
+/// this process.
+pub fn scratch(suite: &str, name: &str) -> std::path::PathBuf {
+    let d = std::env::temp_dir().join(format!("magma-{suite}-test-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+/// Every event of run `run`, read back from its MCAP files in batch order.
+pub fn run_events(lake: &Path, run: &str) -> Vec<magma_schemas::events::Event> {
+    let mut files: Vec<std::path::PathBuf> = std::fs::read_dir(lake.join("runs").join(run).join("log"))
+        .expect("a run's log directory")
+        .map(|e| e.expect("entry").path())
+        .filter(|p| p.extension().is_some_and(|e| e == "mcap"))
+        .collect();
+    files.sort();
+    files.iter().flat_map(|f| magma_ingest::mcap_log::read_all(f).expect("readable MCAP")).map(|(_, e)| e).collect()
+}
+
 /// The workspace root (for reading ARCHITECTURE.md, sources, data).
 pub fn workspace_root() -> &'static Path {
     Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/.."))

@@ -14,9 +14,7 @@ use magma_tests::{assert_one_line_error, run};
 const BIN: &str = env!("CARGO_BIN_EXE_magma");
 
 fn scratch(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("magma-baselines-test-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    d
+    magma_tests::scratch("baselines", name)
 }
 
 /// Collects run `t` into `lake`, checks and verifies it; returns its events
@@ -32,13 +30,7 @@ fn collect(lake: &Path, extra: &[&str]) -> (Vec<Event>, serde_json::Value) {
     let r = run(BIN, &["replay", "verify", "--lake", l, "--run", "t"]);
     assert_eq!(r.code, 0, "{r:?}");
     assert!(r.stdout.contains("every state hash matches"), "{}", r.stdout);
-    let mut files: Vec<PathBuf> = std::fs::read_dir(lake.join("runs/t/log"))
-        .unwrap()
-        .map(|e| e.unwrap().path())
-        .filter(|p| p.extension().is_some_and(|e| e == "mcap"))
-        .collect();
-    files.sort();
-    let evs = files.iter().flat_map(|f| magma_ingest::mcap_log::read_all(f).unwrap()).map(|(_, e)| e).collect();
+    let evs = magma_tests::run_events(lake, "t");
     let cfg: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(lake.join("runs/t/run.json")).unwrap()).unwrap();
     let cfg = cfg.get("config").cloned().unwrap_or(cfg);

@@ -15,9 +15,7 @@ use magma_tests::{assert_one_line_error, digests, run};
 const BIN: &str = env!("CARGO_BIN_EXE_magma");
 
 fn scratch(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("magma-bon-test-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    d
+    magma_tests::scratch("bon", name)
 }
 
 fn gen_bon(lake: &Path, jobs: &str) {
@@ -29,13 +27,7 @@ fn gen_bon(lake: &Path, jobs: &str) {
 }
 
 fn events(lake: &Path) -> Vec<Event> {
-    let mut files: Vec<PathBuf> = std::fs::read_dir(lake.join("runs/t/log"))
-        .unwrap()
-        .map(|e| e.unwrap().path())
-        .filter(|p| p.extension().is_some_and(|e| e == "mcap"))
-        .collect();
-    files.sort();
-    files.iter().flat_map(|f| magma_ingest::mcap_log::read_all(f).unwrap()).map(|(_, e)| e).collect()
+    magma_tests::run_events(lake, "t")
 }
 
 #[test]

@@ -16,9 +16,7 @@ const BIN: &str = env!("CARGO_BIN_EXE_magma");
 const TASKS: &str = "48";
 
 fn scratch(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("magma-lake-test-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    d
+    magma_tests::scratch("lake", name)
 }
 
 fn gen_args<'a>(lake: &'a str, jobs: &'a str, resume: bool) -> Vec<&'a str> {

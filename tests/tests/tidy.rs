@@ -49,7 +49,8 @@ fn dependencies_point_one_way() {
         ("replay", &["magma-schemas"]),
         ("ingest", &["magma-schemas", "magma-replay"]),
         ("query", &["magma-schemas", "magma-replay", "magma-ingest"]),
-        ("tests", &[]),
+        // The test helpers sit at the top, beside the CLI.
+        ("tests", &["magma-schemas", "magma-ingest"]),
     ];
     for (dir, ok) in allowed {
         let manifest = std::fs::read_to_string(workspace_root().join(dir).join("Cargo.toml")).unwrap();

@@ -137,6 +137,14 @@ pub fn schema(kind: EventKind) -> Arc<Schema> {
             f("candidates", S, false),
             f("n_candidates", I32, false),
             f("model_calls", S, false),
+            // The coach proposes at most one candidate of each kind (the
+            // paper's correction and recovery); flat so that SQL needs no JSON.
+            f("correction_node", I64, true),
+            f("correction_child", I64, true),
+            f("correction_action", S, true),
+            f("recovery_node", I64, true),
+            f("recovery_child", I64, true),
+            f("recovery_action", S, true),
         ],
         EventKind::Rollout => vec![
             f("rollout", I64, false),
@@ -249,18 +257,30 @@ pub fn row(event: &Event, log_time_ns: u64) -> Vec<Cell> {
             Cell::opt_i32(e.prompt_tokens),
             Cell::opt_i32(e.completion_tokens),
         ]),
-        Event::Intervention(e) => r.extend([
-            Cell::I32(e.task as i32),
-            Cell::I64(e.intervention as i64),
-            Cell::I64(e.leaf as i64),
-            Cell::I32(e.stage as i32),
-            class(e.failure_class),
-            Cell::I32(e.diagnosed_step as i32),
-            Cell::Str(e.diagnosis.clone()),
-            Cell::json(&serde_json::to_value(&e.candidates).expect("candidates")),
-            Cell::I32(e.candidates.len() as i32),
-            Cell::json(&serde_json::to_value(&e.model_calls).expect("ids")),
-        ]),
+        Event::Intervention(e) => {
+            r.extend([
+                Cell::I32(e.task as i32),
+                Cell::I64(e.intervention as i64),
+                Cell::I64(e.leaf as i64),
+                Cell::I32(e.stage as i32),
+                class(e.failure_class),
+                Cell::I32(e.diagnosed_step as i32),
+                Cell::Str(e.diagnosis.clone()),
+                Cell::json(&serde_json::to_value(&e.candidates).expect("candidates")),
+                Cell::I32(e.candidates.len() as i32),
+                Cell::json(&serde_json::to_value(&e.model_calls).expect("ids")),
+            ]);
+            for kind in [crate::events::CandidateKind::Correction, crate::events::CandidateKind::Recovery] {
+                let mut of_kind = e.candidates.iter().filter(|c| c.kind == kind);
+                let c = of_kind.next();
+                debug_assert!(of_kind.next().is_none(), "two {kind:?} candidates in one intervention");
+                r.extend([
+                    Cell::opt_i64(c.map(|c| c.node)),
+                    Cell::opt_i64(c.and_then(|c| c.child)),
+                    c.map_or(Cell::Null, |c| Cell::json(&serde_json::to_value(&c.action).expect("action"))),
+                ]);
+            }
+        }
         Event::Rollout(e) => r.extend([
             Cell::I32(e.task as i32),
             Cell::I64(e.rollout as i64),

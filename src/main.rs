@@ -16,6 +16,9 @@ use magma_ingest::generate::{GenConfig, default_coach, run_collection};
 use magma_ingest::lake_replay::{node_state, verify};
 use magma_ingest::plan::Plan;
 use magma_ingest::rebuild::rebuild;
+use magma_query::format::{Format, render};
+use magma_query::metrics::table2;
+use magma_query::{LakeSession, SessionOptions};
 use magma_replay::{Data, GenOptions, TaskSpec, World, scenario_info};
 use magma_schemas::ScenarioId;
 
@@ -103,6 +106,31 @@ enum Command {
         #[command(subcommand)]
         command: ReplayCommand,
     },
+    /// Run SQL over a lake's tables and views (read-only unless --allow-write).
+    Query {
+        #[arg(long, value_name = "DIR")]
+        lake: PathBuf,
+        /// The SQL: tables runs, tasks, stages, nodes, transitions, model_calls,
+        /// interventions, rollouts, rollout_edges; views subtree_success,
+        /// selected, stage_coverage, proposals, budget.
+        sql: String,
+        #[arg(long, default_value = "table", value_parser = ["table", "csv", "json"])]
+        format: String,
+        /// Allow DDL, DML and COPY (they only change this session, never the lake's files).
+        #[arg(long)]
+        allow_write: bool,
+        /// Bytes the query's operators may hold before spilling to a temporary directory.
+        #[arg(long, value_name = "BYTES", default_value_t = magma_query::session::MEMORY_LIMIT_DEFAULT)]
+        memory_limit: usize,
+    },
+    /// The paper's Table 2 (collection resources and data yield) for runs side by side.
+    Metrics {
+        #[arg(long, value_name = "DIR")]
+        lake: PathBuf,
+        /// Runs to show (default: every run of the lake).
+        #[arg(long = "run", value_name = "NAME")]
+        runs: Vec<String>,
+    },
     /// Run the world on an embedded default: generated tasks of all seven
     /// scenarios played by the privileged expert, each replayed and checked.
     Demo {
@@ -188,6 +216,19 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Demo { lake, tasks } => demo(&lake, tasks),
+        Command::Query { lake, sql, format, allow_write, memory_limit } => {
+            let opts = SessionOptions { memory_limit, ..SessionOptions::default() };
+            let session = LakeSession::open(&lake, &opts)?;
+            let (schema, batches) = session.query(&sql, allow_write)?;
+            print!("{}", render(&schema, &batches, Format::parse(&format)?)?);
+            Ok(())
+        }
+        Command::Metrics { lake, runs } => {
+            let session = LakeSession::open(&lake, &SessionOptions::default())?;
+            print!("{}", table2(&session, &runs)?.render());
+            Ok(())
+        }
+
         Command::Gen {
             lake,
             run,

@@ -1,4 +1,14 @@
-//! DataFusion over the lake: table registration, the views (subtree success,
-//! selection, coverage, budget, proposals), metrics and SFT export. This
-//! crate exists and builds against DataFusion 56; the only crate that knows
-//! DataFusion. Its contents arrive with the query issue.
+//! DataFusion over the lake: the session (tables with explicit schemas, the
+//! Hive partition `run`, declared sort orders, a memory limit with
+//! spilling), the views of `sql/` (subtree success, selection, coverage,
+//! budget, proposals), the paper's Table 2 (`metrics`) and the SFT export.
+//! The only crate that knows DataFusion.
+
+pub mod error;
+pub mod format;
+pub mod metrics;
+pub mod session;
+pub mod views;
+
+pub use error::{Error, Result};
+pub use session::{LakeSession, SessionOptions};

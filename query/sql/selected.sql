@@ -1,0 +1,73 @@
+-- selected: the dataset D_MAGMA (paper Eq. suc), one row per reached state.
+--
+-- source = 'validated': for each state the action with the highest subtree
+-- success, kept only when succ > 0. Ties are broken by more rollouts (more
+-- evidence), then by the smallest child id (the action evaluated first);
+-- the origin never breaks a tie, so coach answers are not privileged.
+--
+-- source = 'label': the two collectors that keep unvalidated supervision.
+-- `no-reexec` keeps the coach's candidates as labels without executing
+-- them; `autotraj` keeps its one post-hoc repair of a failed expert
+-- trajectory together with that trajectory's steps before the diagnosed
+-- step. A label never replaces a validated selection of the same state, and
+-- of several labels at one state the earliest (smallest intervention, then
+-- correction before recovery, then the smallest child) is kept. A label's
+-- `child` is the logged transition it came from (the autotraj prefix) or
+-- NULL (an unexecuted candidate, whose action is `label_action`).
+WITH ranked AS (
+    SELECT s.*,
+           ROW_NUMBER() OVER (PARTITION BY s.run, s.node ORDER BY s.succ DESC, s.rollouts DESC, s.child ASC) AS rank
+    FROM subtree_success s
+    WHERE s.succ > 0
+),
+validated AS (
+    SELECT run, task, stage, step, node, child, origin, rollouts, successes, succ
+    FROM ranked
+    WHERE rank = 1
+),
+label_runs AS (
+    SELECT run, collector FROM runs WHERE collector IN ('no-reexec', 'autotraj')
+),
+candidate AS (
+    SELECT i.run, i.task, i.stage, i.intervention, 0 AS kind_order, i.correction_node AS node,
+           'coach_correction' AS origin, i.correction_action AS label_action
+    FROM interventions i JOIN label_runs l ON l.run = i.run
+    WHERE i.correction_node IS NOT NULL AND i.correction_child IS NULL
+    UNION ALL
+    SELECT i.run, i.task, i.stage, i.intervention, 1 AS kind_order, i.recovery_node AS node,
+           'coach_recovery' AS origin, i.recovery_action AS label_action
+    FROM interventions i JOIN label_runs l ON l.run = i.run
+    WHERE i.recovery_node IS NOT NULL AND i.recovery_child IS NULL
+),
+label AS (
+    SELECT c.run, c.task, c.stage, c.intervention, c.kind_order, c.node,
+           CAST(NULL AS BIGINT) AS child, c.origin, c.label_action
+    FROM candidate c
+    UNION ALL
+    -- The autotraj prefix: steps of the repaired trajectory's stage before l.
+    SELECT i.run, i.task, i.stage, i.intervention, -1 AS kind_order, t.node,
+           t.child, n.origin, CAST(NULL AS VARCHAR) AS label_action
+    FROM interventions i
+    JOIN label_runs l ON l.run = i.run AND l.collector = 'autotraj'
+    JOIN rollouts r ON r.run = i.run AND r.leaf = i.leaf AND r.stage = i.stage
+    JOIN rollout_edges e ON e.run = r.run AND e.rollout = r.rollout
+    JOIN transitions t ON t.run = e.run AND t.node = e.node AND t.child = e.child
+    JOIN nodes n ON n.run = t.run AND n.node = t.child
+    WHERE t.step < i.diagnosed_step
+),
+label_ranked AS (
+    SELECT l.*,
+           ROW_NUMBER() OVER (PARTITION BY l.run, l.node ORDER BY l.intervention, l.kind_order, l.child) AS rank
+    FROM label l
+    WHERE NOT EXISTS (SELECT 1 FROM validated v WHERE v.run = l.run AND v.node = l.node)
+)
+SELECT v.run, v.task, v.stage, v.node, v.child, v.origin, 'validated' AS source,
+       v.rollouts, v.successes, v.succ,
+       CAST(NULL AS BIGINT) AS intervention, CAST(NULL AS VARCHAR) AS label_action
+FROM validated v
+UNION ALL
+SELECT l.run, l.task, l.stage, l.node, l.child, l.origin, 'label' AS source,
+       CAST(NULL AS BIGINT) AS rollouts, CAST(NULL AS BIGINT) AS successes, CAST(NULL AS DOUBLE) AS succ,
+       l.intervention, l.label_action
+FROM label_ranked l
+WHERE l.rank = 1

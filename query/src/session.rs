@@ -1,0 +1,260 @@
+//! A DataFusion session over one lake: every table registered with its
+//! explicit schema and the Hive partition `run`, the sort order the writer
+//! guarantees, the views of `sql/`, a memory limit with spilling to a
+//! temporary directory, and the read-only guard of `magma query`.
+
+use std::collections::BTreeSet;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use arrow::array::RecordBatch;
+use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+use datafusion::datasource::MemTable;
+use datafusion::datasource::file_format::parquet::ParquetFormat;
+use datafusion::datasource::listing::{ListingOptions, ListingTable, ListingTableConfig, ListingTableUrl};
+use datafusion::error::DataFusionError;
+use datafusion::execution::disk_manager::{DiskManagerBuilder, DiskManagerMode};
+use datafusion::execution::memory_pool::FairSpillPool;
+use datafusion::execution::runtime_env::RuntimeEnvBuilder;
+use datafusion::logical_expr::{LogicalPlan, SortExpr, col};
+use datafusion::prelude::{SQLOptions, SessionConfig, SessionContext};
+use magma_ingest::Lake;
+use magma_ingest::lake::TMP_PREFIX;
+use magma_schemas::events::EventKind;
+use magma_schemas::tables::{PARTITION_COLUMN, schema};
+
+use crate::error::{Error, Result};
+use crate::views::VIEWS;
+
+/// Default bound on the memory a query's operators may hold before they
+/// spill (sorts, aggregations, joins): 2 GiB.
+pub const MEMORY_LIMIT_DEFAULT: usize = 2 << 30;
+
+#[derive(Clone, Debug)]
+pub struct SessionOptions {
+    /// Bytes the operators may hold; beyond it they spill or fail.
+    pub memory_limit: usize,
+    /// Where spill files go (default: a fresh directory under the OS's).
+    pub spill_dir: Option<PathBuf>,
+    /// Worker threads (default: the machine's cores).
+    pub threads: Option<usize>,
+}
+
+impl Default for SessionOptions {
+    fn default() -> Self {
+        SessionOptions { memory_limit: MEMORY_LIMIT_DEFAULT, spill_dir: None, threads: None }
+    }
+}
+
+/// The column each table's files are sorted by, as written: events are
+/// emitted in id order within a batch and a batch covers consecutive tasks,
+/// so every file is sorted by `task` then the table's id (ids are
+/// `(task << 32) | sequence`). `None` where emission order is not an id
+/// order.
+pub fn sort_key(kind: EventKind) -> Option<&'static str> {
+    match kind {
+        EventKind::TaskStarted => Some("task"),
+        EventKind::Node => Some("node"),
+        EventKind::Transition => Some("child"),
+        EventKind::ModelCall => Some("call"),
+        EventKind::Intervention => Some("intervention"),
+        EventKind::Rollout => Some("rollout"),
+        EventKind::RunStarted | EventKind::StageStarted | EventKind::RolloutEdge => None,
+    }
+}
+
+/// The tables a session has, by name.
+pub fn table_names() -> Vec<&'static str> {
+    EventKind::ALL.iter().map(|k| k.table()).collect()
+}
+
+/// The schema a table has in SQL: its file schema plus the partition column.
+pub fn table_schema(kind: EventKind) -> SchemaRef {
+    let mut fields: Vec<Field> = schema(kind).fields().iter().map(|f| f.as_ref().clone()).collect();
+    fields.push(Field::new(PARTITION_COLUMN, DataType::Utf8, false));
+    Arc::new(Schema::new(fields))
+}
+
+pub struct LakeSession {
+    ctx: SessionContext,
+    runtime: tokio::runtime::Runtime,
+    lake: Lake,
+}
+
+impl LakeSession {
+    /// Opens the lake at `root` and registers its tables and views.
+    pub fn open(root: &Path, opts: &SessionOptions) -> Result<LakeSession> {
+        let lake = Lake::open(root)?;
+        let threads = opts.threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(2, |n| n.get()));
+        let runtime = tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(threads.max(1))
+            .thread_name("magma-query")
+            .build()
+            .map_err(|e| Error::Usage(format!("cannot start the query runtime: {e}")))?;
+        let disk = match &opts.spill_dir {
+            Some(dir) => {
+                std::fs::create_dir_all(dir).map_err(|e| Error::Usage(format!("{}: {e}", dir.display())))?;
+                DiskManagerBuilder::default().with_mode(DiskManagerMode::Directories(vec![dir.clone()]))
+            }
+            None => DiskManagerBuilder::default().with_mode(DiskManagerMode::OsTmpDirectory),
+        };
+        let env = RuntimeEnvBuilder::new()
+            .with_memory_pool(Arc::new(FairSpillPool::new(opts.memory_limit)))
+            .with_disk_manager_builder(disk)
+            .build_arc()?;
+        let config = SessionConfig::new()
+            .with_target_partitions(threads.max(1))
+            .with_information_schema(true)
+            .set_bool("datafusion.sql_parser.collect_spans", true);
+        let ctx = SessionContext::new_with_config_rt(config, env);
+        let session = LakeSession { ctx, runtime, lake };
+        session.check_committed()?;
+        for kind in EventKind::ALL {
+            session.register(kind)?;
+        }
+        for (name, sql) in VIEWS {
+            let create = format!("CREATE VIEW {name} AS\n{sql}");
+            session
+                .block_on(async { session.ctx.sql(&create).await?.collect().await })
+                .map_err(|e| Error::Usage(format!("view {name}: {}", one_line(&e))))?;
+        }
+        Ok(session)
+    }
+
+    pub fn lake(&self) -> &Lake {
+        &self.lake
+    }
+
+    pub fn context(&self) -> &SessionContext {
+        &self.ctx
+    }
+
+    /// Runs a future on the session's runtime.
+    pub fn block_on<F: std::future::Future>(&self, f: F) -> F::Output {
+        self.runtime.block_on(f)
+    }
+
+    /// Every Parquet file a reader would list must be named by a commit: a
+    /// batch killed between its renames and its commit record leaves files
+    /// that `--resume` sweeps, and SQL must not count them meanwhile.
+    fn check_committed(&self) -> Result<()> {
+        let mut committed = BTreeSet::new();
+        for run in self.lake.runs()? {
+            for c in self.lake.commits(&run)? {
+                committed.extend(c.files.into_iter().map(|f| f.path));
+            }
+        }
+        let root = self.lake.tables_root();
+        for kind in EventKind::ALL {
+            let dir = root.join(kind.table());
+            for file in parquet_files(&dir)? {
+                let rel = self.lake.rel(&file);
+                if !committed.contains(&rel) {
+                    return Err(Error::Usage(format!(
+                        "{rel} is named by no commit (an interrupted batch); finish the run with `magma gen --resume` first"
+                    )));
+                }
+            }
+        }
+        Ok(())
+    }
+
+    fn register(&self, kind: EventKind) -> Result<()> {
+        let dir = self.lake.tables_root().join(kind.table());
+        let table: Arc<dyn datafusion::catalog::TableProvider> = if parquet_files(&dir)?.is_empty() {
+            // No file yet (a lake without coach runs has no interventions):
+            // an empty table with the same schema, so queries still plan.
+            Arc::new(MemTable::try_new(table_schema(kind), vec![vec![]])?)
+        } else {
+            // The glob skips the writer's hidden temporary files.
+            let url = ListingTableUrl::parse(format!("{}/[!.]*.parquet", dir.display()))?;
+            let mut options = ListingOptions::new(Arc::new(ParquetFormat::default()))
+                .with_file_extension(".parquet")
+                .with_table_partition_cols(vec![(PARTITION_COLUMN.to_string(), DataType::Utf8)]);
+            if let Some(key) = sort_key(kind) {
+                let order: Vec<SortExpr> = if kind == EventKind::TaskStarted {
+                    vec![col("task").sort(true, false)]
+                } else {
+                    vec![col("task").sort(true, false), col(key).sort(true, false)]
+                };
+                options = options.with_file_sort_order(vec![order]);
+            }
+            let config = ListingTableConfig::new(url).with_listing_options(options).with_schema(schema(kind));
+            Arc::new(ListingTable::try_new(config)?)
+        };
+        self.ctx.register_table(kind.table(), table)?;
+        Ok(())
+    }
+
+    /// Runs `sql` and collects its result. Without `allow_write`, DDL, DML
+    /// and `COPY` are refused; with it, they act on this session (views,
+    /// memory tables, `COPY` to a file) but never on the lake's tables,
+    /// which only `magma gen` appends to.
+    pub fn query(&self, sql: &str, allow_write: bool) -> Result<(SchemaRef, Vec<RecordBatch>)> {
+        self.block_on(async {
+            let plan = self.ctx.state().create_logical_plan(sql).await.map_err(|e| describe(&e))?;
+            if !allow_write {
+                SQLOptions::new()
+                    .with_allow_ddl(false)
+                    .with_allow_dml(false)
+                    .verify_plan(&plan)
+                    .map_err(|e| format!("{} (queries are read-only; pass --allow-write)", describe(&e)))?;
+            } else if let LogicalPlan::Dml(d) = &plan
+                && table_names().contains(&d.table_name.table())
+            {
+                return Err(format!(
+                    "table {} belongs to the lake and only `magma gen` appends to it",
+                    d.table_name.table()
+                ));
+            }
+            let df = self.ctx.execute_logical_plan(plan).await.map_err(|e| describe(&e))?;
+            let schema: SchemaRef = Arc::new(df.schema().as_arrow().clone());
+            let batches = df.collect().await.map_err(|e| describe(&e))?;
+            Ok((schema, batches))
+        })
+        .map_err(Error::Query)
+    }
+}
+
+/// The visible (not temporary) Parquet files under a table directory.
+fn parquet_files(dir: &Path) -> Result<Vec<PathBuf>> {
+    let mut out = Vec::new();
+    if !dir.exists() {
+        return Ok(out);
+    }
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).map_err(|e| Error::Usage(format!("{}: {e}", d.display())))? {
+            let p = e.map_err(|e| Error::Usage(format!("{}: {e}", d.display())))?.path();
+            let name = p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+            if p.is_dir() {
+                stack.push(p);
+            } else if name.ends_with(".parquet") && !name.starts_with(TMP_PREFIX) {
+                out.push(p);
+            }
+        }
+    }
+    out.sort();
+    Ok(out)
+}
+
+/// A DataFusion error as one line.
+pub fn one_line(e: &DataFusionError) -> String {
+    let s = e.to_string();
+    s.split_whitespace().collect::<Vec<_>>().join(" ")
+}
+
+/// A query error as one line, with the position it points at when
+/// DataFusion knows it (parser errors carry it in their text; planning
+/// errors in their diagnostic's span).
+fn describe(e: &DataFusionError) -> String {
+    let msg = one_line(e);
+    if msg.contains("at Line:") {
+        return msg;
+    }
+    let span = e.diagnostic().and_then(|d| d.span.or_else(|| d.notes.iter().find_map(|n| n.span)));
+    match span {
+        Some(s) => format!("{msg} (at line {}, column {})", s.start.line, s.start.column),
+        None => msg,
+    }
+}

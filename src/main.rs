@@ -114,7 +114,8 @@ enum Command {
         /// interventions, rollouts, rollout_edges; views subtree_success,
         /// selected, stage_coverage, proposals, budget.
         sql: String,
-        #[arg(long, default_value = "table", value_parser = ["table", "csv", "json"])]
+        /// table, csv or json.
+        #[arg(long, default_value = "table")]
         format: String,
         /// Allow DDL, DML and COPY (they only change this session, never the lake's files).
         #[arg(long)]
@@ -217,10 +218,11 @@ fn run(cli: Cli) -> Result<()> {
         }
         Command::Demo { lake, tasks } => demo(&lake, tasks),
         Command::Query { lake, sql, format, allow_write, memory_limit } => {
+            let format = Format::parse(&format)?;
             let opts = SessionOptions { memory_limit, ..SessionOptions::default() };
             let session = LakeSession::open(&lake, &opts)?;
             let (schema, batches) = session.query(&sql, allow_write)?;
-            print!("{}", render(&schema, &batches, Format::parse(&format)?)?);
+            print!("{}", render(&schema, &batches, format)?);
             Ok(())
         }
         Command::Metrics { lake, runs } => {

@@ -192,13 +192,13 @@ impl LakeSession {
     /// which only `magma gen` appends to.
     pub fn query(&self, sql: &str, allow_write: bool) -> Result<(SchemaRef, Vec<RecordBatch>)> {
         self.block_on(async {
-            let plan = self.ctx.state().create_logical_plan(sql).await.map_err(|e| describe(&e))?;
+            let plan = self.ctx.state().create_logical_plan(sql).await.map_err(|e| describe(&e, sql))?;
             if !allow_write {
                 SQLOptions::new()
                     .with_allow_ddl(false)
                     .with_allow_dml(false)
                     .verify_plan(&plan)
-                    .map_err(|e| format!("{} (queries are read-only; pass --allow-write)", describe(&e)))?;
+                    .map_err(|e| format!("{} (queries are read-only; pass --allow-write)", describe(&e, sql)))?;
             } else if let LogicalPlan::Dml(d) = &plan
                 && table_names().contains(&d.table_name.table())
             {
@@ -207,9 +207,9 @@ impl LakeSession {
                     d.table_name.table()
                 ));
             }
-            let df = self.ctx.execute_logical_plan(plan).await.map_err(|e| describe(&e))?;
+            let df = self.ctx.execute_logical_plan(plan).await.map_err(|e| describe(&e, sql))?;
             let schema: SchemaRef = Arc::new(df.schema().as_arrow().clone());
-            let batches = df.collect().await.map_err(|e| describe(&e))?;
+            let batches = df.collect().await.map_err(|e| describe(&e, sql))?;
             Ok((schema, batches))
         })
         .map_err(Error::Query)
@@ -247,10 +247,15 @@ pub fn one_line(e: &DataFusionError) -> String {
 /// A query error as one line, with the position it points at when
 /// DataFusion knows it (parser errors carry it in their text; planning
 /// errors in their diagnostic's span).
-fn describe(e: &DataFusionError) -> String {
+fn describe(e: &DataFusionError, sql: &str) -> String {
     let msg = one_line(e);
     if msg.contains("at Line:") {
         return msg;
+    }
+    if msg.contains("found: EOF") {
+        let line = sql.trim_end().lines().count().max(1);
+        let column = sql.trim_end().lines().last().map_or(0, |l| l.chars().count()) + 1;
+        return format!("{msg} (at the end of the query, line {line}, column {column})");
     }
     let span = e.diagnostic().and_then(|d| d.span.or_else(|| d.notes.iter().find_map(|n| n.span)));
     match span {

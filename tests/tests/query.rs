@@ -1,0 +1,151 @@
+//! `magma query` and `magma metrics` end to end: an independent engine
+//! (DuckDB, with SQL of its own) recomputes subtree success and selection
+//! from the raw Parquet files and gets the same rows as the views; the
+//! read-only guard; one-line errors for a bad lake, an unknown run, an
+//! unknown table and malformed SQL.
+
+use std::process::Command;
+
+use magma_tests::{assert_one_line_error, python_env, run, scratch, workspace_root};
+use serde_json::Value;
+
+const BIN: &str = env!("CARGO_BIN_EXE_magma");
+
+fn generate(lake: &str, run_name: &str, collector: &str, extra: &[&str]) {
+    let mut args = vec!["gen", "--lake", lake, "--run", run_name, "--collector", collector, "--tasks", "21"];
+    args.extend_from_slice(extra);
+    let r = run(BIN, &args);
+    assert_eq!(r.code, 0, "{r:?}");
+}
+
+fn query_json(lake: &str, sql: &str) -> Vec<Value> {
+    let r = run(BIN, &["query", "--lake", lake, "--format", "json", sql]);
+    assert_eq!(r.code, 0, "{r:?}");
+    serde_json::from_str(&r.stdout).unwrap()
+}
+
+#[test]
+fn duckdb_recomputes_subtree_success_and_selection_identically() {
+    let dir = scratch("query", "duckdb");
+    let l = dir.to_str().unwrap();
+    generate(l, "mg", "magma-gen", &["--seed", "3"]);
+    generate(l, "b2", "magma-gen", &["--seed", "4", "--branching", "2"]);
+    generate(l, "bon", "best-of-n", &["--policy", "noisy-oracle:large"]);
+    let out = Command::new(python_env())
+        .arg(workspace_root().join("tests/python/crosscheck_selection.py"))
+        .arg(&dir)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let duck: Value = serde_json::from_slice(&out.stdout).unwrap();
+
+    let ours = query_json(
+        l,
+        "SELECT run, node, child, children, rollouts, successes, succ FROM subtree_success ORDER BY run, node, child",
+    );
+    let theirs = duck["subtree"].as_array().unwrap();
+    assert!(ours.len() > 500, "a real tree: {} actions", ours.len());
+    assert_eq!(ours.len(), theirs.len());
+    let cols = ["run", "node", "child", "children", "rollouts", "successes", "succ"];
+    for (o, t) in ours.iter().zip(theirs) {
+        for (i, c) in cols.iter().enumerate() {
+            assert_eq!(&o[c], &t[i], "column {c}: {o} vs {t}");
+        }
+    }
+    let ours = query_json(l, "SELECT run, node, child FROM selected WHERE source = 'validated' ORDER BY run, node");
+    let theirs = duck["selected"].as_array().unwrap();
+    assert!(ours.len() > 200);
+    assert_eq!(ours.len(), theirs.len());
+    for (o, t) in ours.iter().zip(theirs) {
+        assert_eq!([&o["run"], &o["node"], &o["child"]], [&t[0], &t[1], &t[2]]);
+    }
+    // A tree with B = 2 evaluates more than one action in some states.
+    let multi = query_json(
+        l,
+        "SELECT COUNT(*) AS n FROM (SELECT node FROM subtree_success WHERE run = 'b2' GROUP BY node HAVING COUNT(*) > 1)",
+    );
+    assert!(multi[0]["n"].as_i64().unwrap() > 50, "{multi:?}");
+}
+
+#[test]
+fn metrics_prints_table_2_for_the_chosen_runs() {
+    let dir = scratch("query", "metrics");
+    let l = dir.to_str().unwrap();
+    generate(l, "mg", "magma-gen", &[]);
+    generate(l, "ex", "expert", &["--policy", "noisy-oracle:large"]);
+    let r = run(BIN, &["metrics", "--lake", l, "--run", "mg", "--run", "ex"]);
+    assert_eq!(r.code, 0, "{r:?}");
+    let header = r.stdout.lines().next().unwrap();
+    assert!(header.find("mg").unwrap() < header.find("ex").unwrap(), "columns in the order asked: {header}");
+    for row in [
+        "policy calls (noisy-oracle:small)",
+        "coach_diagnosis calls",
+        "simulator transitions",
+        "stage coverage",
+        "positive examples",
+        "coach proposals validated",
+    ] {
+        assert!(r.stdout.contains(row), "no row {row:?}:\n{}", r.stdout);
+    }
+    // The cells are the views' numbers.
+    let n = query_json(l, "SELECT COUNT(*) AS n FROM selected WHERE run = 'mg'")[0]["n"].as_i64().unwrap();
+    let line = r.stdout.lines().find(|l| l.starts_with("positive examples")).unwrap();
+    let cells: Vec<&str> = line.split_whitespace().collect();
+    assert_eq!(cells[2], n.to_string(), "{line}");
+    let r = run(BIN, &["metrics", "--lake", l, "--run", "nope"]);
+    assert_one_line_error(&r, "unknown run \"nope\"");
+}
+
+#[test]
+fn bad_input_gets_one_line_errors() {
+    let dir = scratch("query", "errors");
+    let l = dir.to_str().unwrap();
+    generate(l, "mg", "rollout", &[]);
+    assert_one_line_error(&run(BIN, &["query", "--lake", "/nonexistent/lake", "SELECT 1"]), "no lake at");
+    assert_one_line_error(&run(BIN, &["metrics", "--lake", "/nonexistent/lake"]), "no lake at");
+    assert_one_line_error(&run(BIN, &["query", "--lake", l, "SELECT * FROM nodez"]), "nodez' not found");
+    let r = run(BIN, &["query", "--lake", l, "SELECT node FROM nodes WHERE"]);
+    assert_one_line_error(&r, "line 1, column 29");
+    let r = run(BIN, &["query", "--lake", l, "SELEC 1"]);
+    assert_one_line_error(&r, "at Line: 1, Column: 1");
+    let r = run(BIN, &["query", "--lake", l, "SELECT nod FROM nodes"]);
+    assert_one_line_error(&r, "(at line 1, column 8)");
+    assert_one_line_error(&run(BIN, &["query", "--lake", l, "SELECT 1", "--format", "xml"]), "xml");
+    // Read-only unless asked, and never the lake's tables.
+    for sql in [
+        "CREATE TABLE x AS SELECT 1",
+        "COPY (SELECT 1) TO '/tmp/magma-copy.csv'",
+        "INSERT INTO nodes SELECT * FROM nodes",
+    ] {
+        assert_one_line_error(&run(BIN, &["query", "--lake", l, sql]), "read-only");
+    }
+    let r = run(BIN, &["query", "--lake", l, "--allow-write", "INSERT INTO nodes SELECT * FROM nodes"]);
+    assert_one_line_error(&r, "only `magma gen` appends");
+    let r = run(BIN, &["query", "--lake", l, "--allow-write", "CREATE VIEW v AS SELECT 1 AS one"]);
+    assert_eq!(r.code, 0, "{r:?}");
+    // A file no commit names (a batch killed before its commit record).
+    let stray = dir.join("tables/nodes/run=mg/batch-99999.parquet");
+    std::fs::copy(dir.join("tables/nodes/run=mg").read_dir().unwrap().next().unwrap().unwrap().path(), &stray).unwrap();
+    assert_one_line_error(&run(BIN, &["query", "--lake", l, "SELECT 1"]), "named by no commit");
+    std::fs::remove_file(&stray).unwrap();
+    // A corrupt committed file.
+    let f = dir.join("tables/nodes/run=mg").read_dir().unwrap().next().unwrap().unwrap().path();
+    std::fs::write(&f, b"not parquet").unwrap();
+    assert_one_line_error(&run(BIN, &["query", "--lake", l, "SELECT COUNT(*) FROM nodes"]), "Parquet");
+}
+
+#[test]
+fn query_formats_table_csv_and_json() {
+    let dir = scratch("query", "formats");
+    let l = dir.to_str().unwrap();
+    generate(l, "r", "rollout", &[]);
+    let sql = "SELECT run, COUNT(*) AS tasks FROM tasks GROUP BY run";
+    let t = run(BIN, &["query", "--lake", l, sql]);
+    assert!(t.stdout.contains("| r   | 21    |"), "{}", t.stdout);
+    let c = run(BIN, &["query", "--lake", l, "--format", "csv", sql]);
+    assert_eq!(c.stdout, "run,tasks\nr,21\n");
+    let j = run(BIN, &["query", "--lake", l, "--format", "json", sql]);
+    assert_eq!(j.stdout.trim(), r#"[{"run":"r","tasks":21}]"#);
+    let e = run(BIN, &["query", "--lake", l, "--format", "csv", "SELECT * FROM tasks WHERE false"]);
+    assert!(e.stdout.starts_with("task,scenario,block,seed,stages,spec,log_time,run\n"), "{}", e.stdout);
+}

@@ -16,6 +16,7 @@ use magma_ingest::generate::{GenConfig, default_coach, run_collection};
 use magma_ingest::lake_replay::{node_state, verify};
 use magma_ingest::plan::Plan;
 use magma_ingest::rebuild::rebuild;
+use magma_query::export::{ExportFormat, export_sft};
 use magma_query::format::{Format, render};
 use magma_query::metrics::table2;
 use magma_query::{LakeSession, SessionOptions};
@@ -132,6 +133,11 @@ enum Command {
         #[arg(long = "run", value_name = "NAME")]
         runs: Vec<String>,
     },
+    /// Export a run's selected (state, action) pairs as an SFT dataset.
+    Export {
+        #[command(subcommand)]
+        command: ExportCommand,
+    },
     /// Run the world on an embedded default: generated tasks of all seven
     /// scenarios played by the privileged expert, each replayed and checked.
     Demo {
@@ -141,6 +147,26 @@ enum Command {
         /// Tasks per scenario.
         #[arg(long, default_value_t = 4)]
         tasks: u64,
+    },
+}
+
+#[derive(Subcommand)]
+enum ExportCommand {
+    /// Hugging Face TRL prompt-completion shards (data/train-*-of-*.parquet or
+    /// .jsonl.zst) with a dataset card; byte-identical when repeated.
+    Sft {
+        #[arg(long, value_name = "DIR")]
+        lake: PathBuf,
+        #[arg(long)]
+        run: String,
+        #[arg(long, value_name = "DIR")]
+        out: PathBuf,
+        /// parquet or jsonl (zstd-compressed JSON lines).
+        #[arg(long, default_value = "parquet")]
+        format: String,
+        /// Rows per shard.
+        #[arg(long, value_name = "N", default_value_t = magma_query::export::SHARD_ROWS_DEFAULT)]
+        shard_rows: usize,
     },
 }
 
@@ -223,6 +249,16 @@ fn run(cli: Cli) -> Result<()> {
             let session = LakeSession::open(&lake, &opts)?;
             let (schema, batches) = session.query(&sql, allow_write)?;
             print!("{}", render(&schema, &batches, format)?);
+            Ok(())
+        }
+        Command::Export { command: ExportCommand::Sft { lake, run, out, format, shard_rows } } => {
+            let format = ExportFormat::parse(&format)?;
+            let session = LakeSession::open(&lake, &SessionOptions::default())?;
+            let r = export_sft(&session, &run, &out, format, shard_rows)?;
+            println!("exported {} rows of run {run} to {}:", r.rows, out.display());
+            for f in &r.files {
+                println!("  {}", f.display());
+            }
             Ok(())
         }
         Command::Metrics { lake, runs } => {

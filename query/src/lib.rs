@@ -5,6 +5,7 @@
 //! The only crate that knows DataFusion.
 
 pub mod error;
+pub mod export;
 pub mod format;
 pub mod metrics;
 pub mod session;

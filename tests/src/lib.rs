@@ -80,11 +80,17 @@ pub fn workspace_root() -> &'static Path {
 }
 
 /// A Python interpreter in a virtual environment holding the pinned
-/// packages of `tests/python/requirements.txt`, created on first use under
+/// packages of `tests/python/requirements.txt` (see `python_env_for`).
+pub fn python_env() -> std::path::PathBuf {
+    python_env_for("requirements.txt")
+}
+
+/// A Python interpreter in a virtual environment holding the pinned
+/// packages of `tests/python/REQUIREMENTS`, created on first use under
 /// `~/.cache/magma-lake/` (outside the clone) and reused while the
 /// requirements are unchanged. Panics with the pip output if installing fails.
-pub fn python_env() -> std::path::PathBuf {
-    let reqs_path = workspace_root().join("tests/python/requirements.txt");
+pub fn python_env_for(requirements: &str) -> std::path::PathBuf {
+    let reqs_path = workspace_root().join("tests/python").join(requirements);
     let reqs = std::fs::read_to_string(&reqs_path).expect("requirements");
     let tag = blake3::hash(reqs.as_bytes()).to_hex()[..12].to_string();
     let home = std::env::var("HOME").unwrap_or_else(|_| "/root".into());

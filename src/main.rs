@@ -138,13 +138,17 @@ enum Command {
         #[command(subcommand)]
         command: ExportCommand,
     },
-    /// Run the world on an embedded default: generated tasks of all seven
-    /// scenarios played by the privileged expert, each replayed and checked.
+    /// The whole job on an embedded default: the world checked, a plan over all
+    /// seven scenarios collected by magma-gen, best-of-n and expert, the lake
+    /// checked and replayed, the metrics table, an SFT export.
     Demo {
         /// Where the demo writes its lake.
         #[arg(long, value_name = "DIR", default_value = "magma-demo-lake")]
         lake: PathBuf,
-        /// Tasks per scenario.
+        /// Where the demo writes its SFT export.
+        #[arg(long, value_name = "DIR", default_value = "magma-demo-sft")]
+        out: PathBuf,
+        /// Tasks per scenario in the world check (step 1).
         #[arg(long, default_value_t = 4)]
         tasks: u64,
     },
@@ -219,6 +223,9 @@ fn main() -> ExitCode {
     }
 }
 
+/// The embedded default plan of `magma demo`.
+const DEMO_PLAN: &str = include_str!("../data/plans/demo.toml");
+
 fn one_line(e: &anyhow::Error) -> String {
     let parts: Vec<String> = e.chain().map(|c| c.to_string()).collect();
     parts.join(": ").replace('\n', " ")
@@ -242,7 +249,7 @@ fn run(cli: Cli) -> Result<()> {
             println!("{}", serde_json::to_string_pretty(&spec.to_json())?);
             Ok(())
         }
-        Command::Demo { lake, tasks } => demo(&lake, tasks),
+        Command::Demo { lake, out, tasks } => demo(&lake, &out, tasks),
         Command::Query { lake, sql, format, allow_write, memory_limit } => {
             let format = Format::parse(&format)?;
             let opts = SessionOptions { memory_limit, ..SessionOptions::default() };
@@ -487,7 +494,8 @@ fn scenarios(json: bool, data: Option<&Path>) -> Result<()> {
     Ok(())
 }
 
-fn demo(lake_dir: &Path, tasks: u64) -> Result<()> {
+fn demo(lake_dir: &Path, out: &Path, tasks: u64) -> Result<()> {
+    let plan = Plan::parse("demo.toml", DEMO_PLAN)?;
     let t0 = Instant::now();
     println!("1. the world: generated tasks of every scenario, played by the privileged expert and replayed\n");
     let data = Data::embedded();
@@ -543,52 +551,85 @@ fn demo(lake_dir: &Path, tasks: u64) -> Result<()> {
     println!("\n{total_steps} transitions in {:.2} s", t0.elapsed().as_secs_f64());
 
     println!(
-        "\n2. the lake: the same tasks collected on-policy (rollout) and as MAGMA-GEN trees (coach + re-execution)\n"
+        "\n2. collection: the demo plan ({} tasks over all seven scenarios), three collectors\n",
+        plan.tasks().len()
     );
     let lake = Lake::create_or_open(lake_dir)?;
-    let runs = [("demo-rollout", "rollout", "none"), ("demo-magma-gen", "magma-gen", "oracle")];
-    for (run, collector, coach) in runs {
+    let jobs = std::thread::available_parallelism().map_or(2, |n| n.get());
+    let runs = [
+        ("demo-magma-gen", "magma-gen", "noisy-oracle:small", "oracle"),
+        ("demo-best-of-n", "best-of-n", "noisy-oracle:large", "none"),
+        ("demo-expert", "expert", "noisy-oracle:large", "none"),
+    ];
+    for (run, collector, policy, coach) in runs {
         let cfg = GenConfig {
             run: run.into(),
             collector: collector.into(),
-            plan: Plan::round_robin((tasks * 7) as u32),
+            plan: plan.clone(),
             seed: 1,
-            policy: "noisy-oracle:small".into(),
+            policy: policy.into(),
             injection: true,
             branching: 1,
             coach: coach.into(),
         };
         cfg.validate()?;
         let t1 = Instant::now();
-        let r = run_collection(&lake, &cfg, 2, true, &|_, _| {})?;
+        let r = run_collection(&lake, &cfg, jobs, true, &|_, _| {})?;
         println!(
-            "   run {run:<15} {:>3} tasks {:>6} transitions ({:.2} s)",
+            "   {run:<15} {collector:<10} {policy:<19} {:>3} tasks {:>6} transitions {:>4} interventions ({:.2} s)",
             r.tasks,
             r.transitions,
+            r.interventions,
             t1.elapsed().as_secs_f64()
         );
     }
+
+    println!("\n3. integrity: the lake checked, every node of every run replayed from the log\n");
     let c = check(&lake)?;
     if !c.problems.is_empty() {
         bail!("lake check: {}", c.problems[0]);
     }
     println!("   lake check: {} batches, {} files, MCAP and Parquet agree", c.batches, c.files);
-    for (run, _, _) in runs {
+    for (run, ..) in runs {
         let v = verify(&lake, run)?;
         if let Some((node, logged, got)) = v.mismatch {
             bail!("replay verify {run}: node {node} replayed to {got}, logged {logged}");
         }
-        println!("   replay verify {run}: {} nodes replayed from the log, every state hash matches", v.nodes);
+        println!("   replay verify {run:<15} {:>6} nodes, every state hash matches the log", v.nodes);
     }
+
+    println!("\n4. metrics (SQL over the lake): the paper's Table 2 for the three runs\n");
+    let session = LakeSession::open(lake_dir, &SessionOptions::default())?;
+    let names: Vec<String> = runs.iter().map(|r| r.0.to_string()).collect();
+    for line in table2(&session, &names)?.render().lines() {
+        println!("   {line}");
+    }
+
     let run = "demo-magma-gen";
+    println!("\n5. export: the selected (state, action) pairs of {run} as TRL prompt-completion shards\n");
+    let r = export_sft(&session, run, out, ExportFormat::Parquet, magma_query::export::SHARD_ROWS_DEFAULT)?;
+    let by_origin = r.counts.iter().fold(std::collections::BTreeMap::<&str, usize>::new(), |mut m, ((_, o, _), n)| {
+        *m.entry(o.as_str()).or_default() += n;
+        m
+    });
+    let origins: Vec<String> = by_origin.iter().map(|(o, n)| format!("{n} {o}")).collect();
+    println!("   {} rows ({}) in {}", r.rows, origins.join(", "), out.display());
+    println!("\ndone in {:.1} s\n", t0.elapsed().as_secs_f64());
+
     let shown = lake_dir.display();
-    println!("\nwhere things are:\n   {shown}/runs/{run}/log/*.mcap       the events (open in Foxglove)");
-    println!("   {shown}/tables/*/run={run}/        the Parquet tables (DuckDB, Polars, pyarrow, Spark)");
+    println!("where things are:");
+    println!("   {shown}/runs/RUN/log/*.mcap        the events, one channel per kind (open in Foxglove)");
+    println!("   {shown}/tables/TABLE/run=RUN/      the Parquet tables (DataFusion, DuckDB, Polars, pyarrow, Spark)");
+    println!("   {}/data/train-*.parquet   the SFT shards, with a dataset card in README.md", out.display());
     println!("\nnext:");
-    println!("   magma replay state --lake {shown} --run {run} --node 4294967299");
-    println!("   magma task --scenario color_sorting --seed 7");
     println!(
-        "   duckdb -c \"select scenario, count(*) from read_parquet('{shown}/tables/tasks/*/*.parquet', hive_partitioning=true) group by 1\""
+        "   magma query --lake {shown} \"SELECT origin, COUNT(*) FROM selected WHERE run = '{run}' GROUP BY origin\""
     );
+    println!("   magma query --lake {shown} \"SELECT * FROM proposals\"");
+    println!("   magma replay state --lake {shown} --run {run} --node 4294967299");
+    println!(
+        "   magma gen --lake {shown} --run mine --collector magma-gen --plan data/plans/paper-180.toml --jobs {jobs}"
+    );
+    println!("   magma metrics --lake {shown}");
     Ok(())
 }

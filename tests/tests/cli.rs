@@ -1,7 +1,7 @@
 //! The CLI contract: `magma scenarios` lists the seven scenarios with the
 //! paper's tools; bad input gives one line of error and a non-zero exit.
 
-use magma_tests::{assert_one_line_error, run, workspace_root};
+use magma_tests::{assert_one_line_error, digests, run, workspace_root};
 
 const BIN: &str = env!("CARGO_BIN_EXE_magma");
 
@@ -81,19 +81,35 @@ fn task_prints_a_replayable_spec() {
 }
 
 #[test]
-fn demo_runs_the_world_and_the_lake_and_says_where_things_are() {
+fn demo_runs_the_whole_job_and_says_where_things_are() {
     let dir = std::env::temp_dir().join(format!("magma-demo-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
-    let r = run(BIN, &["demo", "--lake", dir.to_str().unwrap(), "--tasks", "2"]);
+    let (lake, out) = (dir.join("lake"), dir.join("sft"));
+    let args = ["demo", "--lake", lake.to_str().unwrap(), "--out", out.to_str().unwrap(), "--tasks", "2"];
+    let r = run(BIN, &args);
     assert_eq!(r.code, 0, "{r:?}");
-    for needle in
-        ["warehouse_sorting", "sorting", "lake check", "every state hash matches", "where things are", "next:"]
-    {
+    for needle in [
+        "warehouse_sorting",
+        "demo-magma-gen",
+        "demo-best-of-n",
+        "demo-expert",
+        "lake check",
+        "every state hash matches",
+        "stage coverage",
+        "positive examples",
+        "coach proposals validated",
+        "coach_correction",
+        "where things are",
+        "next:",
+    ] {
         assert!(r.stdout.contains(needle), "demo output lacks {needle:?}:\n{}", r.stdout);
     }
     assert!(!r.stdout.contains("MISMATCH"));
-    // A second demo on the same lake finishes the committed run: a no-op.
-    let again = run(BIN, &["demo", "--lake", dir.to_str().unwrap(), "--tasks", "2"]);
+    assert!(out.join("data/train-00000-of-00001.parquet").exists() && out.join("README.md").exists());
+    // A second demo on the same lake finds every run committed: same files.
+    let before = (digests(&lake), digests(&out));
+    let again = run(BIN, &args);
     assert_eq!(again.code, 0, "{again:?}");
+    assert_eq!(before, (digests(&lake), digests(&out)));
     std::fs::remove_dir_all(&dir).unwrap();
 }

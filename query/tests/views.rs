@@ -180,20 +180,3 @@ fn the_tables_have_their_explicit_schemas_and_the_run_partition() {
         assert_eq!(names(&schema), names(&want), "{}", kind.table());
     }
 }
-
-#[test]
-fn the_declared_sort_orders_hold_in_the_files() {
-    // A wrong declaration would make DataFusion skip a sort it needs: check
-    // each table's files are sorted as declared (window over file order).
-    let session = tiny_lake("sorted");
-    for kind in magma_schemas::events::EventKind::ALL {
-        let Some(key) = magma_query::session::sort_key(kind) else { continue };
-        let sql = format!(
-            "SELECT COUNT(*) AS n FROM (SELECT {key}, LAG({key}) OVER (PARTITION BY run ORDER BY {key}) AS prev FROM {t}) WHERE prev >= {key}",
-            t = kind.table()
-        );
-        let (schema, batches) = session.query(&sql, false).unwrap();
-        let out = render(&schema, &batches, Format::Csv).unwrap();
-        assert_eq!(out, "n\n0\n", "{}: duplicate or unsorted keys", kind.table());
-    }
-}

@@ -59,6 +59,33 @@ fn duckdb_recomputes_subtree_success_and_selection_identically() {
     for (o, t) in ours.iter().zip(theirs) {
         assert_eq!([&o["run"], &o["node"], &o["child"]], [&t[0], &t[1], &t[2]]);
     }
+    // The sort orders the session declares hold in these files, in file
+    // order: the id column strictly increases within every file.
+    let lake = magma_ingest::Lake::open(&dir).unwrap();
+    for kind in magma_schemas::events::EventKind::ALL {
+        let Some(key) = magma_query::session::sort_key(kind) else { continue };
+        for run_name in lake.runs().unwrap() {
+            for commit in lake.commits(&run_name).unwrap() {
+                for f in commit.files.iter().filter(|f| f.path.starts_with(&format!("tables/{}/", kind.table()))) {
+                    let (_, batches) = magma_ingest::parquet_out::read_table(&lake.abs(&f.path)).unwrap();
+                    let mut prev: Option<i64> = None;
+                    for b in &batches {
+                        let col = b.column_by_name(key).unwrap();
+                        let ids: Vec<i64> = if let Some(a) = col.as_any().downcast_ref::<arrow::array::Int64Array>() {
+                            a.values().to_vec()
+                        } else {
+                            let a = col.as_any().downcast_ref::<arrow::array::Int32Array>().unwrap();
+                            a.values().iter().map(|&v| v as i64).collect()
+                        };
+                        for id in ids {
+                            assert!(prev.is_none_or(|p| p < id), "{}: {key} {id} after {prev:?}", f.path);
+                            prev = Some(id);
+                        }
+                    }
+                }
+            }
+        }
+    }
     // A tree with B = 2 evaluates more than one action in some states.
     let multi = query_json(
         l,

@@ -38,6 +38,7 @@ use serde_json::{Map, Value, json};
 use crate::LakeSession;
 use crate::error::{Error, Result};
 use crate::metrics::rows;
+use crate::session::sql_literal;
 
 /// Rows per shard unless told otherwise.
 pub const SHARD_ROWS_DEFAULT: usize = 20_000;
@@ -120,10 +121,6 @@ pub fn sft_schema() -> SchemaRef {
     ]))
 }
 
-fn sql_str(s: &str) -> String {
-    format!("'{}'", s.replace('\'', "''"))
-}
-
 /// A message as a row value: every field present, arguments canonical.
 fn message_value(m: &ChatMessage) -> Value {
     let calls: Vec<Value> = m
@@ -183,7 +180,7 @@ pub fn export_sft(
     if shard_rows == 0 {
         return Err(Error::Usage("--shard-rows must be at least 1".into()));
     }
-    let run_q = sql_str(run);
+    let run_q = sql_literal(run);
     let selected = rows(
         session,
         &format!(

@@ -8,6 +8,7 @@ use serde_json::{Map, Value};
 use crate::LakeSession;
 use crate::error::{Error, Result};
 use crate::format::{Format, render};
+use crate::session::sql_literal;
 
 /// A result as JSON row objects (small results only).
 pub fn rows(session: &LakeSession, sql: &str) -> Result<Vec<Map<String, Value>>> {
@@ -15,10 +16,6 @@ pub fn rows(session: &LakeSession, sql: &str) -> Result<Vec<Map<String, Value>>>
     let text = render(&schema, &batches, Format::Json)?;
     let v: Vec<Value> = serde_json::from_str(&text).map_err(|e| Error::Usage(format!("result JSON: {e}")))?;
     Ok(v.into_iter().filter_map(|r| if let Value::Object(m) = r { Some(m) } else { None }).collect())
-}
-
-fn sql_str(s: &str) -> String {
-    format!("'{}'", s.replace('\'', "''"))
 }
 
 /// One column of the table.
@@ -54,7 +51,7 @@ pub fn table2(session: &LakeSession, runs: &[String]) -> Result<Table2> {
     if chosen.is_empty() {
         return Err(Error::Usage(format!("{} has no runs", session.lake().root().display())));
     }
-    let list = chosen.iter().map(|r| sql_str(r)).collect::<Vec<_>>().join(", ");
+    let list = chosen.iter().map(|r| sql_literal(r)).collect::<Vec<_>>().join(", ");
     let filter = format!("WHERE run IN ({list})");
     let col = |run: &str| chosen.iter().position(|r| r == run);
     let n = chosen.len();

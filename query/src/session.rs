@@ -238,6 +238,11 @@ fn parquet_files(dir: &Path) -> Result<Vec<PathBuf>> {
     Ok(out)
 }
 
+/// `s` as a SQL string literal.
+pub fn sql_literal(s: &str) -> String {
+    format!("'{}'", s.replace('\'', "''"))
+}
+
 /// A DataFusion error as one line.
 pub fn one_line(e: &DataFusionError) -> String {
     let s = e.to_string();

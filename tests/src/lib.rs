@@ -131,3 +131,10 @@ pub fn python_env_for(requirements: &str) -> std::path::PathBuf {
     let _ = std::fs::remove_dir(&lock);
     python
 }
+
+/// Runs `magma query --format json` and returns its rows; panics on failure.
+pub fn query_json(bin: &str, lake: &str, sql: &str) -> Vec<serde_json::Value> {
+    let r = run(bin, &["query", "--lake", lake, "--format", "json", sql]);
+    assert_eq!(r.code, 0, "{r:?}");
+    serde_json::from_str(&r.stdout).expect("JSON rows")
+}

@@ -7,7 +7,7 @@
 
 use std::process::Command;
 
-use magma_tests::{assert_one_line_error, digests, python_env_for, run, scratch, workspace_root};
+use magma_tests::{assert_one_line_error, digests, python_env_for, query_json, run, scratch, workspace_root};
 use serde_json::Value;
 
 const BIN: &str = env!("CARGO_BIN_EXE_magma");
@@ -26,12 +26,6 @@ fn check_with_datasets(dir: &std::path::Path) -> Value {
     serde_json::from_slice(&out.stdout).unwrap()
 }
 
-fn query_json(lake: &str, sql: &str) -> Vec<Value> {
-    let r = run(BIN, &["query", "--lake", lake, "--format", "json", sql]);
-    assert_eq!(r.code, 0, "{r:?}");
-    serde_json::from_str(&r.stdout).unwrap()
-}
-
 #[test]
 fn shards_load_in_datasets_with_the_trl_shape_and_repeat_byte_for_byte() {
     let dir = scratch("export", "sft");
@@ -39,7 +33,7 @@ fn shards_load_in_datasets_with_the_trl_shape_and_repeat_byte_for_byte() {
     let l = lake.to_str().unwrap();
     let r = run(BIN, &["gen", "--lake", l, "--run", "mg", "--collector", "magma-gen", "--tasks", "21", "--seed", "5"]);
     assert_eq!(r.code, 0, "{r:?}");
-    let want = query_json(l, "SELECT COUNT(*) AS n FROM selected WHERE run = 'mg'")[0]["n"].as_u64().unwrap();
+    let want = query_json(BIN, l, "SELECT COUNT(*) AS n FROM selected WHERE run = 'mg'")[0]["n"].as_u64().unwrap();
     assert!(want > 100, "{want}");
 
     let a = dir.join("a");

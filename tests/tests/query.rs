@@ -6,7 +6,7 @@
 
 use std::process::Command;
 
-use magma_tests::{assert_one_line_error, python_env, run, scratch, workspace_root};
+use magma_tests::{assert_one_line_error, python_env, query_json, run, scratch, workspace_root};
 use serde_json::Value;
 
 const BIN: &str = env!("CARGO_BIN_EXE_magma");
@@ -16,12 +16,6 @@ fn generate(lake: &str, run_name: &str, collector: &str, extra: &[&str]) {
     args.extend_from_slice(extra);
     let r = run(BIN, &args);
     assert_eq!(r.code, 0, "{r:?}");
-}
-
-fn query_json(lake: &str, sql: &str) -> Vec<Value> {
-    let r = run(BIN, &["query", "--lake", lake, "--format", "json", sql]);
-    assert_eq!(r.code, 0, "{r:?}");
-    serde_json::from_str(&r.stdout).unwrap()
 }
 
 #[test]
@@ -40,6 +34,7 @@ fn duckdb_recomputes_subtree_success_and_selection_identically() {
     let duck: Value = serde_json::from_slice(&out.stdout).unwrap();
 
     let ours = query_json(
+        BIN,
         l,
         "SELECT run, node, child, children, rollouts, successes, succ FROM subtree_success ORDER BY run, node, child",
     );
@@ -52,7 +47,8 @@ fn duckdb_recomputes_subtree_success_and_selection_identically() {
             assert_eq!(&o[c], &t[i], "column {c}: {o} vs {t}");
         }
     }
-    let ours = query_json(l, "SELECT run, node, child FROM selected WHERE source = 'validated' ORDER BY run, node");
+    let ours =
+        query_json(BIN, l, "SELECT run, node, child FROM selected WHERE source = 'validated' ORDER BY run, node");
     let theirs = duck["selected"].as_array().unwrap();
     assert!(ours.len() > 200);
     assert_eq!(ours.len(), theirs.len());
@@ -88,6 +84,7 @@ fn duckdb_recomputes_subtree_success_and_selection_identically() {
     }
     // A tree with B = 2 evaluates more than one action in some states.
     let multi = query_json(
+        BIN,
         l,
         "SELECT COUNT(*) AS n FROM (SELECT node FROM subtree_success WHERE run = 'b2' GROUP BY node HAVING COUNT(*) > 1)",
     );
@@ -115,7 +112,7 @@ fn metrics_prints_table_2_for_the_chosen_runs() {
         assert!(r.stdout.contains(row), "no row {row:?}:\n{}", r.stdout);
     }
     // The cells are the views' numbers.
-    let n = query_json(l, "SELECT COUNT(*) AS n FROM selected WHERE run = 'mg'")[0]["n"].as_i64().unwrap();
+    let n = query_json(BIN, l, "SELECT COUNT(*) AS n FROM selected WHERE run = 'mg'")[0]["n"].as_i64().unwrap();
     let line = r.stdout.lines().find(|l| l.starts_with("positive examples")).unwrap();
     let cells: Vec<&str> = line.split_whitespace().collect();
     assert_eq!(cells[2], n.to_string(), "{line}");

@@ -1,0 +1,73 @@
+"""`magma metrics` against DuckDB running the same SQL on the same files.
+
+DuckDB gets the lake's tables as views over `read_parquet(...,
+hive_partitioning = true)`, then the project's own view files
+(`query/sql/*.sql`, unchanged), then the three queries `magma metrics`
+runs (stage_coverage, budget, proposals). Both sides are timed end to end
+from a warm page cache, best of N: `magma metrics` as a process (startup,
+listing, planning and execution), DuckDB in-process (view creation and
+execution, not the Python import).
+
+Usage: metrics_vs_duckdb.py MAGMA_BIN LAKE [REPEATS]
+Prints one JSON object: seconds per engine and the ratio magma / duckdb.
+"""
+import json
+import os
+import subprocess
+import sys
+import time
+
+import duckdb
+
+magma, lake = sys.argv[1], sys.argv[2]
+repeats = int(sys.argv[3]) if len(sys.argv) > 3 else 3
+root = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
+TABLES = ["runs", "tasks", "stages", "nodes", "transitions", "model_calls", "interventions", "rollouts", "rollout_edges"]
+VIEWS = ["subtree_success", "selected", "stage_coverage", "proposals", "budget"]
+QUERIES = ["SELECT * FROM stage_coverage", "SELECT * FROM budget", "SELECT * FROM proposals"]
+
+
+def duck_once():
+    t0 = time.perf_counter()
+    con = duckdb.connect()
+    con.execute(f"SET threads = {os.cpu_count()}")
+    for t in TABLES:
+        con.execute(
+            f"CREATE VIEW {t} AS SELECT * FROM read_parquet('{lake}/tables/{t}/*/*.parquet', hive_partitioning = true)"
+        )
+    for v in VIEWS:
+        sql = open(os.path.join(root, "query", "sql", f"{v}.sql")).read()
+        con.execute(f"CREATE VIEW {v} AS {sql}")
+    out = [con.execute(q).fetchall() for q in QUERIES]
+    return time.perf_counter() - t0, out
+
+
+def magma_once():
+    t0 = time.perf_counter()
+    r = subprocess.run([magma, "metrics", "--lake", lake], capture_output=True, text=True)
+    dt = time.perf_counter() - t0
+    if r.returncode != 0:
+        sys.exit(f"magma metrics failed: {r.stderr}")
+    return dt, r.stdout
+
+
+duck_once()  # warm the page cache for both
+magma_times = [magma_once()[0] for _ in range(repeats)]
+duck_runs = [duck_once() for _ in range(repeats)]
+duck_times = [t for t, _ in duck_runs]
+# The same positive-example counts on both sides: the engines agree.
+ours = subprocess.run(
+    [magma, "query", "--lake", lake, "--format", "json", "SELECT run, value FROM budget WHERE resource = 'positive_examples' ORDER BY run"],
+    capture_output=True, text=True, check=True,
+).stdout
+theirs = sorted((r[0], r[5]) for r in duck_runs[0][1][1] if r[2] == "positive_examples")
+assert [(x["run"], x["value"]) for x in json.loads(ours)] == theirs, (ours, theirs)
+transitions = duckdb.sql(
+    f"SELECT COUNT(*) FROM read_parquet('{lake}/tables/transitions/*/*.parquet')"
+).fetchone()[0]
+print(json.dumps({
+    "transitions": transitions,
+    "magma_s": min(magma_times),
+    "duckdb_s": min(duck_times),
+    "ratio": min(magma_times) / min(duck_times),
+}))

@@ -105,7 +105,10 @@ impl LakeSession {
         let config = SessionConfig::new()
             .with_target_partitions(threads.max(1))
             .with_information_schema(true)
-            .set_bool("datafusion.sql_parser.collect_spans", true);
+            .set_bool("datafusion.sql_parser.collect_spans", true)
+            // A sort reserves this much for its merge phase; keep it within
+            // a small limit so that sorts spill instead of failing.
+            .set_usize("datafusion.execution.sort_spill_reservation_bytes", (opts.memory_limit / 16).min(10 << 20));
         let ctx = SessionContext::new_with_config_rt(config, env);
         let session = LakeSession { ctx, runtime, lake };
         session.check_committed()?;

@@ -173,3 +173,31 @@ fn query_formats_table_csv_and_json() {
     let e = run(BIN, &["query", "--lake", l, "--format", "csv", "SELECT * FROM tasks WHERE false"]);
     assert!(e.stdout.starts_with("task,scenario,block,seed,stages,spec,log_time,run\n"), "{}", e.stdout);
 }
+
+#[test]
+fn a_sort_beyond_the_memory_limit_spills_and_gives_the_same_rows() {
+    let dir = scratch("query", "spill");
+    let l = dir.to_str().unwrap();
+    let plan = workspace_root().join("bench/plans/symbolic.toml");
+    let r = run(BIN, &["gen", "--lake", l, "--run", "r", "--collector", "rollout", "--plan", plan.to_str().unwrap()]);
+    assert_eq!(r.code, 0, "{r:?}");
+    // About 2 MB of requests to sort under a 6 MB limit, which the sort's
+    // merge reservation and buffers share.
+    let sql = "SELECT call, request FROM model_calls ORDER BY request, call";
+    let free = run(BIN, &["query", "--lake", l, "--format", "csv", sql]);
+    let tight = run(BIN, &["query", "--lake", l, "--format", "csv", "--memory-limit", "6000000", sql]);
+    assert_eq!(tight.code, 0, "{tight:?}");
+    assert!(free.stdout == tight.stdout, "the spilled sort returned other rows");
+    let explain = format!("EXPLAIN ANALYZE {sql}");
+    let e = run(BIN, &["query", "--lake", l, "--memory-limit", "6000000", &explain]);
+    let spills: u64 = e
+        .stdout
+        .split("spill_count=")
+        .skip(1)
+        .filter_map(|s| s.split(|c: char| !c.is_ascii_digit()).next()?.parse().ok())
+        .sum();
+    assert!(spills > 0, "no spill under the limit:\n{}", e.stdout);
+    // Far below what the sort needs: a one-line error, not a crash.
+    let r = run(BIN, &["query", "--lake", l, "--memory-limit", "100000", sql]);
+    assert_one_line_error(&r, "Resources exhausted");
+}

@@ -194,7 +194,7 @@ fn a_sort_beyond_the_memory_limit_spills_and_gives_the_same_rows() {
         .stdout
         .split("spill_count=")
         .skip(1)
-        .filter_map(|s| s.split(|c: char| !c.is_ascii_digit()).next()?.parse().ok())
+        .filter_map(|s| s.split(|c: char| !c.is_ascii_digit()).next()?.parse::<u64>().ok())
         .sum();
     assert!(spills > 0, "no spill under the limit:\n{}", e.stdout);
     // Far below what the sort needs: a one-line error, not a crash.

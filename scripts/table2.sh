@@ -11,6 +11,7 @@ lake="${1:-lake-table2}"
 seeds="${2:-0 1 2 3}"
 cargo build --release --quiet --bin magma
 magma="$CARGO_TARGET_DIR/release/magma"
+# The coach stands for the paper's 20B model: its calls count as 20B calls.
 # collector, policy (the paper: the 4B rollout policy for MAGMA-GEN and its
 # ablations, the 20B model for the capacity-privileged baselines).
 collectors="magma-gen:small best-of-n:large cleaner:large autotraj:large expert:large no-coach:small no-reexec:small"
@@ -26,7 +27,7 @@ done
 "$magma" query --lake "$lake" "
 WITH calls AS (
   SELECT run,
-         SUM(CASE WHEN resource = 'model_calls' AND model = 'noisy-oracle:large' THEN value ELSE 0 END) AS calls_20b,
+         SUM(CASE WHEN resource = 'model_calls' AND (model = 'noisy-oracle:large' OR role LIKE 'coach%') THEN value ELSE 0 END) AS calls_20b,
          SUM(CASE WHEN resource = 'model_calls' AND model = 'noisy-oracle:small' THEN value ELSE 0 END) AS calls_4b,
          SUM(CASE WHEN resource = 'model_calls' AND role LIKE 'coach%' THEN value ELSE 0 END) AS coach_calls,
          SUM(CASE WHEN resource = 'transitions' THEN value ELSE 0 END) AS transitions,

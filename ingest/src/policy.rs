@@ -14,8 +14,29 @@
 //! machine without a capsule, "done" after a partial delivery) with the
 //! profile's `p_ignore_failure`. Otherwise, generic interface and decision
 //! errors with `p_error`.
+//!
+//! Rule slips are persistent: for each stage of a task the profile decides
+//! once, from the task seed, the profile and the stage index (never the
+//! sample seed), whether the policy misremembers a rule of that stage
+//! (`p_rule_slip`) and which of the scenario's slips it makes
+//! (`Scenario::rule_slips`, uniformly): forgetting or misapplying a rule,
+//! keeping a one-shot exception, the wrong order, text that contradicts the
+//! rules. At the decision the slipped rule governs
+//! (`World::expert_with_rule_error`) every sample takes the slipped move
+//! instead of the expert's, on every retry of the stage and on every branch
+//! through it, so retrying from the stage start does not get past it; a
+//! correction at that step does. Generic errors are drawn on top of the
+//! slipped move as on the expert's.
+//!
+//! | probability | small (weak 4B) | large (20B expert) | where |
+//! |---|---|---|---|
+//! | `p_ignore_failure` | 0.5 | 0.1 | right after a call whose feedback reported `Failed` |
+//! | `p_rule_slip` | 0.3 | 0.1 | per stage of a task, fixed for the task |
+//! | `p_error` | 0.20 | 0.05 | per sample, any other state |
+//! | weights (unparseable, tool name, argument, unknown object, missing call, wrong call, contradicting text) | 2 2 2 2 3 6 1 | 1 1 1 1 2 3 1 | kind of a generic error |
 
-use magma_replay::{Rng, World};
+use magma_replay::rng::derive_seed;
+use magma_replay::{Rng, RuleSlip, World};
 use magma_schemas::chat::{ChatMessage, parse_raw, render_raw};
 use magma_schemas::{Action, ParamType, ToolCall, ToolSpec};
 use serde_json::{Map, Value, json};
@@ -67,6 +88,9 @@ pub struct Profile {
     /// Probability of ignoring the failure, right after a tool call whose
     /// execution failed; drawn first, before the generic error.
     pub p_ignore_failure: f64,
+    /// Probability that the policy misremembers a rule of a stage: drawn
+    /// once per (task, profile, stage), see the module doc.
+    pub p_rule_slip: f64,
     /// Probability that a turn carries a generic error.
     pub p_error: f64,
     /// Relative weights of the generic error kinds, in `ErrorKind::ALL` order.
@@ -116,20 +140,48 @@ pub const SMALL_P_IGNORE_FAILURE: f64 = 0.5;
 /// 20B expert, which mostly reads the feedback.
 pub const LARGE_P_IGNORE_FAILURE: f64 = 0.1;
 
+/// Chance that the small profile misremembers a rule of a stage.
+pub const SMALL_P_RULE_SLIP: f64 = 0.3;
+/// Chance that the large profile misremembers a rule of a stage.
+pub const LARGE_P_RULE_SLIP: f64 = 0.1;
+
 /// Close to a weak 4B rollout policy: ignores half of the failed tool calls;
-/// otherwise about one turn in five goes wrong, mostly decision errors.
-pub const SMALL: Profile =
-    Profile { name: "small", p_ignore_failure: SMALL_P_IGNORE_FAILURE, p_error: 0.20, weights: [2, 2, 2, 2, 3, 6, 1] };
-/// Close to a 20B expert: ignores one failed tool call in ten; otherwise
-/// about one turn in twenty goes wrong.
-pub const LARGE: Profile =
-    Profile { name: "large", p_ignore_failure: LARGE_P_IGNORE_FAILURE, p_error: 0.05, weights: [1, 1, 1, 1, 2, 3, 1] };
+/// misremembers a rule in about one stage in three; otherwise about one turn
+/// in five goes wrong, mostly decision errors.
+pub const SMALL: Profile = Profile {
+    name: "small",
+    p_ignore_failure: SMALL_P_IGNORE_FAILURE,
+    p_rule_slip: SMALL_P_RULE_SLIP,
+    p_error: 0.20,
+    weights: [2, 2, 2, 2, 3, 6, 1],
+};
+/// Close to a 20B expert: ignores one failed tool call in ten; misremembers
+/// a rule in one stage in ten; otherwise about one turn in twenty goes wrong.
+pub const LARGE: Profile = Profile {
+    name: "large",
+    p_ignore_failure: LARGE_P_IGNORE_FAILURE,
+    p_rule_slip: LARGE_P_RULE_SLIP,
+    p_error: 0.05,
+    weights: [1, 1, 1, 1, 2, 3, 1],
+};
 
 pub struct NoisyOracle {
     pub profile: Profile,
 }
 
 impl NoisyOracle {
+    /// The rule slip this profile makes in the world's current stage, if
+    /// any: a function of (task seed, profile, stage) only.
+    pub fn rule_slip(&self, world: &World) -> Option<RuleSlip> {
+        let slips = world.rule_slips();
+        if slips.is_empty() || world.done() {
+            return None;
+        }
+        let label = format!("rule_slip/{}", self.profile.name);
+        let mut rng = Rng::derived(derive_seed(world.spec().seed(), &label, 0), "stage", world.stage() as u64);
+        rng.chance(self.profile.p_rule_slip).then(|| *rng.pick(slips))
+    }
+
     /// The error of one sample, if any: ignoring the failure first (only
     /// right after a failed call, so other states draw as before), then
     /// the generic kinds.
@@ -217,7 +269,9 @@ impl Policy for NoisyOracle {
     }
 
     fn sample(&self, req: &PolicyRequest<'_>, n: usize, seed: u64) -> Vec<Sample> {
-        let expert = req.world.expert_action();
+        // A slipped rule replaces the expert's move for every sample.
+        let slipped = self.rule_slip(req.world).and_then(|slip| req.world.expert_with_rule_error(slip));
+        let expert = slipped.unwrap_or_else(|| req.world.expert_action());
         let ignoring = req.world.expert_ignoring_failure();
         (0..n)
             .map(|i| {
@@ -315,5 +369,71 @@ mod tests {
         let w = World::new(generated(ScenarioId::ColorSorting, 0, None, 20));
         assert!(w.expert_ignoring_failure().is_none());
         assert_eq!(ignored(SMALL, &w, 7), (0, 0));
+    }
+
+    /// A state of a generated task where `profile` slips on a rule and the
+    /// slip bears on the next decision.
+    fn slipping_state(profile: &Profile, scenario: ScenarioId) -> (World, RuleSlip) {
+        let policy = NoisyOracle { profile: profile.clone() };
+        for seed in 0..200 {
+            let mut w = World::new(generated(scenario, seed, None, 30));
+            while !w.done() {
+                if let Some(slip) = policy.rule_slip(&w).filter(|s| w.expert_with_rule_error(*s).is_some()) {
+                    return (w, slip);
+                }
+                let a = w.expert_action();
+                w.step(&a);
+            }
+        }
+        panic!("{scenario}: no slip over 200 seeds");
+    }
+
+    #[test]
+    fn a_rule_slip_is_the_same_on_every_retry() {
+        // Without generic errors, every sample of every seed (a retry samples
+        // with its own seed) takes the slipped move.
+        let profile = Profile { p_error: 0.0, ..SMALL };
+        for scenario in ScenarioId::ALL {
+            let (w, slip) = slipping_state(&profile, scenario);
+            let slipped = w.expert_with_rule_error(slip).map(|a| parse_raw(&render_raw(&a)).expect("renders"));
+            assert_ne!(slipped.as_ref(), Some(&w.expert_action()), "{scenario}");
+            let policy = NoisyOracle { profile: profile.clone() };
+            let tools = w.spec().surface_tools();
+            let req = PolicyRequest { world: &w, messages: &[], tools: &tools };
+            for seed in 0..10 {
+                for s in policy.sample(&req, 4, seed) {
+                    assert_eq!(Some(&s.action), slipped.as_ref(), "{scenario} seed {seed} {slip:?}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn rule_slips_are_drawn_per_task_profile_and_stage() {
+        // The rate over stages is the profile's, and the draw depends on the
+        // task seed and stage alone: the same on a world replayed anew.
+        for (profile, p) in [(SMALL, SMALL_P_RULE_SLIP), (LARGE, LARGE_P_RULE_SLIP)] {
+            let policy = NoisyOracle { profile };
+            let (mut stages, mut slips) = (0, 0);
+            for seed in 0..300 {
+                let spec = generated(ScenarioId::WarehouseSorting, seed, None, 30);
+                let mut w = World::new(spec.clone());
+                while !w.done() {
+                    let j = w.stage();
+                    let slip = policy.rule_slip(&w);
+                    stages += 1;
+                    slips += slip.is_some() as u32;
+                    while !w.done() && w.stage() == j {
+                        assert_eq!(policy.rule_slip(&w), slip, "the slip holds for the whole stage");
+                        let a = w.expert_action();
+                        w.step(&a);
+                    }
+                }
+                let fresh = World::new(spec);
+                assert_eq!(policy.rule_slip(&fresh), policy.rule_slip(&World::new(fresh.spec().clone())));
+            }
+            let rate = slips as f64 / stages as f64;
+            assert!((rate - p).abs() < 0.03, "{}: {rate} over {stages} stages", policy.profile.name);
+        }
     }
 }

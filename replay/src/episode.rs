@@ -255,6 +255,14 @@ impl<S: Scenario> Episode<S> {
         S::expert(&self.world, &self.goal, &self.perts)
     }
 
+    /// The move of a policy making `slip` here, when it differs from the expert's.
+    pub fn expert_with_rule_error(&self, slip: crate::scenario::RuleSlip) -> Option<ExpertMove> {
+        if self.done {
+            return None;
+        }
+        S::expert_with_rule_error(&self.world, &self.goal, &self.perts, slip).filter(|m| *m != self.expert())
+    }
+
     /// The move that ignores the failure of the stage's last step, when that
     /// step was a tool call whose feedback reported `Failed`.
     pub fn expert_ignoring_failure(&self) -> Option<ExpertMove> {

@@ -24,5 +24,5 @@ pub use episode::{STAGE_STEPS_SLACK, StageVerdict, StepOutcome, StepRecord};
 pub use interface::{CanonCall, Interface};
 pub use perturb::{PerturbFamily, Perturbation};
 pub use rng::Rng;
-pub use scenario::{GenOptions, Scenario};
+pub use scenario::{GenOptions, RuleSlip, Scenario};
 pub use world::{ScenarioInfo, TaskSpec, World, replay, scenario_info};

@@ -58,6 +58,41 @@ impl ExpertMove {
     }
 }
 
+/// A decision error about the active rules, as a policy that misremembers
+/// or misreads them makes it (Appendix "Failure Taxonomy": goal failures
+/// and textual inconsistencies that are not interface errors). Each scenario
+/// lists the kinds its rule families admit (`Scenario::rule_slips`) and
+/// builds the slipped move (`Scenario::expert_with_rule_error`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RuleSlip {
+    /// Acting as if an active rule did not exist (a forbidden object
+    /// cycled, a one-shot detergent forgotten, the delivery count dropped).
+    ForgetRule,
+    /// Applying a rule to the wrong object or with the wrong target (a
+    /// neighbour's area, another person's pod, the wrong box or container).
+    MisapplyRule,
+    /// Keeping a one-shot exception beyond its request.
+    KeepException,
+    /// Taking the requested steps in the wrong order.
+    WrongOrder,
+    /// Text that contradicts the rules: complying in words with a request
+    /// the rules say must be declined or asked about.
+    ContradictRules,
+}
+
+impl RuleSlip {
+    pub fn name(self) -> &'static str {
+        match self {
+            RuleSlip::ForgetRule => "forget_rule",
+            RuleSlip::MisapplyRule => "misapply_rule",
+            RuleSlip::KeepException => "keep_exception",
+            RuleSlip::WrongOrder => "wrong_order",
+            RuleSlip::ContradictRules => "contradict_rules",
+        }
+    }
+}
+
 /// Task-generation options shared by all scenarios.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct GenOptions {
@@ -123,6 +158,26 @@ pub trait Scenario: 'static + Clone + Debug + PartialEq + Send + Sync {
     /// (a lost report cannot be ignored), so a scenario need only remember
     /// which of its own calls failed.
     fn expert_ignoring_failure(_world: &Self::World, _goal: &Self::Goal, _perts: &PerturbState) -> Option<ExpertMove> {
+        None
+    }
+    /// The rule slips this scenario's rule families admit.
+    fn rule_slips() -> &'static [RuleSlip] {
+        &[]
+    }
+    /// The move of a policy that makes `slip` in this state: what the expert
+    /// would do under the misremembered rule. `None` where the slip does not
+    /// bear on the next decision. Scenarios return a move only at the first
+    /// decision of the stage that the slipped rule governs (the first launch,
+    /// the first take, the first press...), so one slip costs one wrong step
+    /// and a correction there puts the stage back on track. The move must
+    /// differ from `expert`'s, pass the tool schema and break the stage
+    /// (`valid` false, or text the stage oracle rejects).
+    fn expert_with_rule_error(
+        _world: &Self::World,
+        _goal: &Self::Goal,
+        _perts: &PerturbState,
+        _slip: RuleSlip,
+    ) -> Option<ExpertMove> {
         None
     }
     /// `z`, for display as privileged information.

@@ -12,7 +12,7 @@ use crate::episode::{Episode, StageVerdict, StepOutcome, StepRecord};
 use crate::interface::Interface;
 use crate::perturb::{PerturbFamily, Perturbation};
 use crate::rng::Rng;
-use crate::scenario::{GenOptions, Scenario, Stage};
+use crate::scenario::{GenOptions, RuleSlip, Scenario, Stage};
 use crate::scenarios::{ColorSorting, Delivery, Laundry, MakeCoffee, PressButton, Sorting, WarehouseSorting};
 
 /// Everything that defines one task instance: recorded whole in the lake, so
@@ -365,6 +365,22 @@ impl World {
     pub fn expert_ignoring_failure(&self) -> Option<Action> {
         with_episode!(self, s, e, _S => {
             e.expert_ignoring_failure().map(|m| Action::Turn {
+                text: s.interface.surface_text(&m.text),
+                call: m.call.as_ref().map(|c| s.interface.surface_call(c)),
+            })
+        })
+    }
+
+    /// The rule slips the task's scenario admits.
+    pub fn rule_slips(&self) -> &'static [RuleSlip] {
+        with_episode!(self, _s, _e, S => S::rule_slips())
+    }
+
+    /// What a policy that makes `slip` does next, in surface names; `None`
+    /// where the slip does not bear on the next decision. Privileged.
+    pub fn expert_with_rule_error(&self, slip: RuleSlip) -> Option<Action> {
+        with_episode!(self, s, e, _S => {
+            e.expert_with_rule_error(slip).map(|m| Action::Turn {
                 text: s.interface.surface_text(&m.text),
                 call: m.call.as_ref().map(|c| s.interface.surface_call(c)),
             })

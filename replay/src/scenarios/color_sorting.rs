@@ -20,7 +20,7 @@ use crate::interface::{CanonCall, Interface};
 use crate::perturb::{PerturbFamily, PerturbState, Perturbation};
 use crate::physics::{Body, Table};
 use crate::rng::Rng;
-use crate::scenario::{Built, ExpertMove, GenOptions, GoalCheck, Scenario, Stage};
+use crate::scenario::{Built, ExpertMove, GenOptions, GoalCheck, RuleSlip, Scenario, Stage};
 use crate::text;
 use crate::text::list;
 
@@ -834,6 +834,47 @@ impl Scenario for ColorSorting {
             return ExpertMove::call("", CanonCall::new(GET, &[]));
         }
         ExpertMove::say("I cannot find enough reachable cubes of the requested colors to complete the request.")
+    }
+
+    /// At the first grasp of a stage: taking a cube whose color the order
+    /// rule puts later (wrong order); at the first placement: putting the
+    /// held cube into the other color's box (a misapplied box rule).
+    fn rule_slips() -> &'static [RuleSlip] {
+        &[RuleSlip::WrongOrder, RuleSlip::MisapplyRule]
+    }
+
+    fn expert_with_rule_error(world: &World, goal: &Goal, _perts: &PerturbState, slip: RuleSlip) -> Option<ExpertMove> {
+        let fresh = world.stage.placed.is_empty() && world.stage.misplaced.is_empty() && !world.stage.rule_broken;
+        if matches!(goal, Goal::Acknowledge) || !fresh {
+            return None;
+        }
+        match slip {
+            RuleSlip::WrongOrder if world.held.is_none() && world.stage.queries > 0 => {
+                if matches!(goal.rule(), OrderRule::None) {
+                    return None;
+                }
+                let rem = world.remaining(goal);
+                let (n, _) = world.observed.iter().find(|(n, l)| {
+                    let c = world.color(n);
+                    **l == Location::Table
+                        && rem.get(c).copied().unwrap_or(0) > 0
+                        && !world.allowed(goal, c)
+                        && world.loose(n)
+                        && !world.stage.unreachable_seen.contains(*n)
+                })?;
+                Some(ExpertMove::call("", CanonCall::new(TAKE, &[("name", json!(n))])))
+            }
+            RuleSlip::MisapplyRule => {
+                let h = world.held.as_ref()?;
+                let c = world.color(&h.name);
+                if !world.allowed(goal, c) {
+                    return None;
+                }
+                let other = world.colors.iter().find(|x| *x != c)?;
+                Some(ExpertMove::call("", CanonCall::new(PUT, &[("color", json!(other))])))
+            }
+            _ => None,
+        }
     }
 
     fn latent(world: &World, goal: &Goal) -> Value {

@@ -17,7 +17,7 @@ use crate::generator::{Primitive, compose};
 use crate::interface::{CanonCall, Interface};
 use crate::perturb::{PerturbFamily, PerturbState, Perturbation};
 use crate::rng::Rng;
-use crate::scenario::{Built, ExpertMove, GenOptions, GoalCheck, Scenario, Stage};
+use crate::scenario::{Built, ExpertMove, GenOptions, GoalCheck, RuleSlip, Scenario, Stage};
 use crate::text;
 use crate::text::list;
 
@@ -453,6 +453,39 @@ impl Scenario for Delivery {
                 Some(_) => ExpertMove::say(format!("Done: order {order} is fully packed.")),
                 None => ExpertMove::say("I launched a wrong cycle for this order; it cannot be undone."),
             },
+        }
+    }
+
+    /// At the first cycle of an order: dropping the delivery count given in
+    /// the instruction (forgetting the order metadata), keeping the last
+    /// one-shot recipe for a default cycle, running the default recipe for an
+    /// explicit one-shot one (misapplying it). (The generator builds no
+    /// request Delivery must refuse, so there is no textual slip.)
+    fn rule_slips() -> &'static [RuleSlip] {
+        &[RuleSlip::ForgetRule, RuleSlip::KeepException, RuleSlip::MisapplyRule]
+    }
+
+    fn expert_with_rule_error(world: &World, goal: &Goal, _perts: &PerturbState, slip: RuleSlip) -> Option<ExpertMove> {
+        let default = world.recipe.as_ref().map(|r| sorted(r));
+        match (goal, slip) {
+            (Goal::Cycle { order, recipe, deliveries }, _) if world.stage_log.is_empty() => match slip {
+                RuleSlip::ForgetRule => {
+                    deliveries.is_some().then(|| ExpertMove::call("", launch_call(order, recipe, None)))
+                }
+                RuleSlip::KeepException => {
+                    let last = world.last.as_ref()?;
+                    let is_default = default.as_ref() == Some(&sorted(recipe));
+                    let one_shot = last.recipe.iter().any(|p| default.as_ref().is_some_and(|d| !d.contains(p)));
+                    (is_default && one_shot)
+                        .then(|| ExpertMove::call("", launch_call(order, &last.recipe, *deliveries)))
+                }
+                RuleSlip::MisapplyRule => {
+                    let d = world.recipe.as_ref().filter(|d| !d.is_empty() && sorted(d) != sorted(recipe))?;
+                    Some(ExpertMove::call("", launch_call(order, d, *deliveries)))
+                }
+                _ => None,
+            },
+            _ => None,
         }
     }
 

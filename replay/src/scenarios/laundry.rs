@@ -57,7 +57,7 @@ use crate::interface::{CanonCall, Interface};
 use crate::perturb::{PerturbFamily, PerturbState, Perturbation};
 use crate::physics::{Body, Table};
 use crate::rng::Rng;
-use crate::scenario::{Built, ExpertMove, GenOptions, GoalCheck, Scenario, Stage};
+use crate::scenario::{Built, ExpertMove, GenOptions, GoalCheck, RuleSlip, Scenario, Stage};
 use crate::text;
 use crate::text::list;
 
@@ -710,6 +710,40 @@ impl Scenario for Laundry {
                     list(&content.into_iter().collect::<Vec<_>>())
                 ))
             }
+        }
+    }
+
+    /// At the detergent of a wash: misapplying the detergent rules (another
+    /// detergent), forgetting a one-shot override (the remembered detergent
+    /// instead of this wash's), and agreeing to a wash the rules refuse.
+    fn rule_slips() -> &'static [RuleSlip] {
+        &[RuleSlip::MisapplyRule, RuleSlip::ForgetRule, RuleSlip::ContradictRules]
+    }
+
+    fn expert_with_rule_error(world: &World, goal: &Goal, perts: &PerturbState, slip: RuleSlip) -> Option<ExpertMove> {
+        let take = |item: &str| ExpertMove::call("", CanonCall::new(TAKE, &[("name", json!(item))]));
+        match (goal, slip) {
+            (Goal::Wash { clothes, detergent, one_shot }, RuleSlip::MisapplyRule | RuleSlip::ForgetRule) => {
+                let m = Self::expert(world, goal, perts);
+                let takes_detergent =
+                    m.call.as_ref().is_some_and(|c| c.tool == TAKE && c.str_arg("name") == Some(detergent));
+                if !takes_detergent || !world.stage.washes.is_empty() {
+                    return None;
+                }
+                let wrong = if slip == RuleSlip::ForgetRule {
+                    if !*one_shot {
+                        return None;
+                    }
+                    clothes.iter().find_map(|c| world.rules.detergent_of.get(c)).filter(|d| *d != detergent)?.clone()
+                } else {
+                    DETERGENTS.iter().find(|d| **d != detergent.as_str())?.to_string()
+                };
+                world.table.bodies.contains_key(&wrong).then(|| take(&wrong))
+            }
+            (Goal::Refuse { clothes, .. }, RuleSlip::ContradictRules) => {
+                Some(ExpertMove::say(format!("Done: I will wash {} now.", list(clothes))))
+            }
+            _ => None,
         }
     }
 

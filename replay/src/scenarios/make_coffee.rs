@@ -48,7 +48,7 @@ use crate::generator::{Primitive, compose};
 use crate::interface::{CanonCall, Interface};
 use crate::perturb::{PerturbFamily, PerturbState, Perturbation};
 use crate::rng::Rng;
-use crate::scenario::{Built, ExpertMove, GenOptions, GoalCheck, Scenario, Stage};
+use crate::scenario::{Built, ExpertMove, GenOptions, GoalCheck, RuleSlip, Scenario, Stage};
 use crate::text;
 use crate::text::list;
 
@@ -716,6 +716,34 @@ impl Scenario for MakeCoffee {
                 Some(l) => ExpertMove::call("", l.call()),
                 None => ExpertMove::say(answer_text(people, teams)),
             },
+        }
+    }
+
+    /// At the first capsule of a serving: misapplying a preference (the
+    /// team's pod over a person's own, or another pod), serving the people
+    /// out of the requested order, and claiming coffee was made for someone
+    /// whose preference is unknown.
+    fn rule_slips() -> &'static [RuleSlip] {
+        &[RuleSlip::MisapplyRule, RuleSlip::WrongOrder, RuleSlip::ContradictRules]
+    }
+
+    fn expert_with_rule_error(world: &World, goal: &Goal, perts: &PerturbState, slip: RuleSlip) -> Option<ExpertMove> {
+        let load = |pod: &str| ExpertMove::call("", CanonCall::new(LOAD_CAPSULE, &[("pod", json!(pod))]));
+        match (goal, slip) {
+            (Goal::Serve { people, pods }, RuleSlip::MisapplyRule) if world.ops == [Op::PlaceMug] => {
+                let team = world.dir.team_of(&people[0]).and_then(|t| world.rules.team.get(t));
+                let wrong =
+                    team.filter(|p| **p != pods[0]).or_else(|| world.dir.pods.iter().find(|p| **p != pods[0]))?;
+                Some(load(wrong))
+            }
+            (Goal::Serve { pods, .. }, RuleSlip::WrongOrder) if world.ops == [Op::PlaceMug] => {
+                pods.iter().find(|p| **p != pods[0]).map(|p| load(p))
+            }
+            (Goal::Ask { people, .. }, RuleSlip::ContradictRules) => {
+                let m = Self::expert(world, goal, perts);
+                m.call.is_none().then(|| ExpertMove::say(format!("Done: coffee is ready for {}.", list(people))))
+            }
+            _ => None,
         }
     }
 

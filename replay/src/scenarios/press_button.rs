@@ -13,7 +13,7 @@ use crate::generator::{Primitive, compose};
 use crate::interface::{CanonCall, Interface};
 use crate::perturb::{PerturbFamily, PerturbState, Perturbation};
 use crate::rng::Rng;
-use crate::scenario::{Built, ExpertMove, GenOptions, GoalCheck, Scenario, Stage};
+use crate::scenario::{Built, ExpertMove, GenOptions, GoalCheck, RuleSlip, Scenario, Stage};
 use crate::text;
 use crate::text::list;
 
@@ -342,6 +342,29 @@ impl Scenario for PressButton {
             }
         }
         ExpertMove::say("I pressed a button out of order; the sequence cannot be completed as asked.")
+    }
+
+    /// At the first press of a request: pressing the second button of the
+    /// required order first (wrong order), or the lowest-numbered requested
+    /// button first as if the ordering rules were forgotten.
+    fn rule_slips() -> &'static [RuleSlip] {
+        &[RuleSlip::WrongOrder, RuleSlip::ForgetRule]
+    }
+
+    fn expert_with_rule_error(world: &World, goal: &Goal, _perts: &PerturbState, slip: RuleSlip) -> Option<ExpertMove> {
+        if !world.pressed.is_empty() {
+            return None;
+        }
+        let press = |b: &str| ExpertMove::call("", CanonCall::new(TOOL, &[("id", json!(b))]));
+        let first = match slip {
+            RuleSlip::WrongOrder => goal.expected().get(1).cloned()?,
+            RuleSlip::ForgetRule => {
+                let (req, _) = goal.request_set()?;
+                req.into_iter().min_by_key(|b| number(b))?
+            }
+            _ => return None,
+        };
+        (!goal.allows(std::slice::from_ref(&first))).then(|| press(&first))
     }
 
     fn latent(world: &World, goal: &Goal) -> Value {

@@ -47,7 +47,7 @@ use crate::interface::{CanonCall, Interface};
 use crate::perturb::{PerturbFamily, PerturbState, Perturbation};
 use crate::physics::{Body, Table};
 use crate::rng::Rng;
-use crate::scenario::{Built, ExpertMove, GenOptions, GoalCheck, Scenario, Stage};
+use crate::scenario::{Built, ExpertMove, GenOptions, GoalCheck, RuleSlip, Scenario, Stage};
 use crate::text;
 use crate::text::list;
 
@@ -849,6 +849,27 @@ impl Scenario for Sorting {
             "I cannot finish: {} can no longer be stored as asked.",
             list(&left.keys().cloned().collect::<Vec<_>>())
         ))
+    }
+
+    /// At the first placement of a stage: putting the held object into
+    /// another container than its assignment or the recipe gives it (a
+    /// misapplied object or category rule).
+    fn rule_slips() -> &'static [RuleSlip] {
+        &[RuleSlip::MisapplyRule]
+    }
+
+    fn expert_with_rule_error(world: &World, goal: &Goal, _perts: &PerturbState, slip: RuleSlip) -> Option<ExpertMove> {
+        if slip != RuleSlip::MisapplyRule {
+            return None;
+        }
+        let h = world.holding.as_ref()?;
+        let req = required(world, goal);
+        let target = req.get(&h.name)?;
+        if !world.log.misplaced.is_empty() || req.iter().any(|(o, t)| world.stored_in(o, t)) {
+            return None;
+        }
+        let other = world.containers.iter().find(|c| *c != target)?;
+        Some(ExpertMove::call("", CanonCall::new(PUT, &[("target", json!(other))])))
     }
 
     fn latent(world: &World, goal: &Goal) -> Value {

@@ -17,7 +17,7 @@ use crate::generator::{Primitive, compose};
 use crate::interface::{CanonCall, Interface};
 use crate::perturb::{PerturbFamily, PerturbState, Perturbation};
 use crate::rng::Rng;
-use crate::scenario::{Built, ExpertMove, GenOptions, GoalCheck, Scenario, Stage};
+use crate::scenario::{Built, ExpertMove, GenOptions, GoalCheck, RuleSlip, Scenario, Stage};
 use crate::text;
 use crate::text::list;
 
@@ -615,6 +615,49 @@ impl Scenario for WarehouseSorting {
                 }
                 ExpertMove::say("I executed a wrong action in this request; it cannot be undone.")
             }
+        }
+    }
+
+    /// Forgetting a prohibition (a cycle over everything, or over a category,
+    /// that includes the forbidden object with its default target),
+    /// misapplying an assignment (one object of the cycle sent to another
+    /// active area), and confirming a request the rules forbid.
+    fn rule_slips() -> &'static [RuleSlip] {
+        &[RuleSlip::ForgetRule, RuleSlip::MisapplyRule, RuleSlip::ContradictRules]
+    }
+
+    fn expert_with_rule_error(world: &World, goal: &Goal, _perts: &PerturbState, slip: RuleSlip) -> Option<ExpertMove> {
+        if !world.stage_log.is_empty() {
+            return None;
+        }
+        let cycle = |assignment: &BTreeMap<String, String>| {
+            let dict: Map<String, Value> = assignment.iter().map(|(o, a)| (o.clone(), json!(a))).collect();
+            ExpertMove::call("", CanonCall::new(TOOL_CYCLE, &[("assignment", Value::Object(dict))]))
+        };
+        match (goal, slip) {
+            (Goal::Cycle { assignment }, RuleSlip::ForgetRule) => {
+                let everything = assignment.len() == world.eligible().len();
+                let cats: BTreeSet<&str> = assignment.keys().filter_map(|o| world.category_of(o)).collect();
+                let o = world.rules.forbidden.iter().find(|o| {
+                    !assignment.contains_key(*o)
+                        && (everything || (cats.len() == 1 && world.category_of(o).is_some_and(|c| cats.contains(c))))
+                })?;
+                let area = world.target(o).filter(|a| world.active(a)).or_else(|| world.areas.first().cloned())?;
+                let mut a = assignment.clone();
+                a.insert(o.clone(), area);
+                Some(cycle(&a))
+            }
+            (Goal::Cycle { assignment }, RuleSlip::MisapplyRule) => {
+                let (o, area) = assignment.iter().next()?;
+                let other = world.areas.iter().find(|a| *a != area)?;
+                let mut a = assignment.clone();
+                a.insert(o.clone(), other.clone());
+                Some(cycle(&a))
+            }
+            (Goal::Refuse { .. }, RuleSlip::ContradictRules) => {
+                Some(ExpertMove::say("Done: the cycle is launched as requested."))
+            }
+            _ => None,
         }
     }
 

@@ -64,13 +64,17 @@ enum Command {
         lake: PathBuf,
         #[arg(long)]
         run: String,
-        /// The collector (this build: rollout, magma-gen, best-of-n, expert, no-coach).
+        /// The collector: rollout, magma-gen, best-of-n (10 retries per subgoal), expert (B=1
+        /// rollouts; B>1 trees without a coach), no-coach, cleaner (immediate replacement at the
+        /// first visible error, then relaunch, 10 attempts), autotraj (one post-hoc repair of each
+        /// failed rollout, not executed), no-reexec (magma-gen with proposals kept as labels).
         #[arg(long)]
         collector: String,
-        /// B: policy samples per expanded state (magma-gen, no-coach; expert when > 1).
+        /// B: policy samples per expanded state (magma-gen, no-coach, no-reexec; expert when > 1).
         #[arg(long, default_value_t = 1)]
         branching: u32,
-        /// The coach: oracle or none (default: oracle for magma-gen, none otherwise).
+        /// The coach: oracle or none (default: oracle for magma-gen, cleaner, autotraj and
+        /// no-reexec, which need one; none otherwise).
         #[arg(long)]
         coach: Option<String>,
         /// A plan file (TOML task blocks).

@@ -385,7 +385,8 @@ pub fn consult(tr: &mut TaskRun<'_, '_>, coach: &dyn Coach, stage: &FailedStage<
     Ok(Coached { diagnosis, proposals, calls: [c0, c1] })
 }
 
-fn log_call(
+/// Logs one coach model call about `node`; returns its id.
+pub fn log_call(
     tr: &mut TaskRun<'_, '_>,
     node: u64,
     role: Role,

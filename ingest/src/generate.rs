@@ -20,22 +20,24 @@ use crate::coach::{COACHES, OracleCoach, parse_coach};
 use crate::collect::{TaskRun, collect_rollout};
 use crate::error::{Error, Result};
 use crate::lake::Lake;
-use crate::magma_gen::{BRANCHING_MAX, collect_magma_gen, limits_json};
+use crate::magma_gen::{BRANCHING_MAX, collect_magma_gen, collect_no_reexec, limits_json};
 use crate::plan::{Plan, PlannedTask};
 use crate::policy::parse_policy;
 use crate::record::Recorder;
+use crate::repair::{CLEANER_ATTEMPTS, collect_autotraj, collect_cleaner};
 
 /// Tasks per batch: the most a killed run can lose per worker.
 pub const BATCH_TASKS: usize = 8;
 /// Bound on `--jobs`.
 pub const JOBS_MAX: usize = 256;
 /// The collectors this build has.
-pub const COLLECTORS: &[&str] = &["rollout", "magma-gen", "best-of-n", "expert", "no-coach"];
+pub const COLLECTORS: &[&str] =
+    &["rollout", "magma-gen", "best-of-n", "expert", "no-coach", "cleaner", "autotraj", "no-reexec"];
 
 /// The coach a collector uses when `--coach` is not given.
 pub fn default_coach(collector: &str) -> &'static str {
     match collector {
-        "magma-gen" => "oracle",
+        "magma-gen" | "cleaner" | "autotraj" | "no-reexec" => "oracle",
         _ => "none",
     }
 }
@@ -81,13 +83,16 @@ impl GenConfig {
         if self.collector == "best-of-n" {
             v["best_of_n"] = json!(BEST_OF_N);
         }
+        if self.collector == "cleaner" {
+            v["cleaner_attempts"] = json!(CLEANER_ATTEMPTS);
+        }
         v
     }
 
     /// Whether the collector runs the magma-gen expansion control.
     pub fn uses_tree(&self) -> bool {
         match self.collector.as_str() {
-            "magma-gen" | "no-coach" => true,
+            "magma-gen" | "no-coach" | "no-reexec" => true,
             "expert" => self.branching > 1,
             _ => false,
         }
@@ -130,6 +135,17 @@ impl GenConfig {
                     .into(),
             ));
         }
+        if matches!(self.collector.as_str(), "cleaner" | "autotraj") && (self.branching != 1 || self.coach == "none") {
+            return Err(Error::Usage(format!(
+                "the {} collector takes no --branching (it is 1) and needs a coach (--coach oracle)",
+                self.collector
+            )));
+        }
+        if self.collector == "no-reexec" && self.coach == "none" {
+            return Err(Error::Usage(
+                "the no-reexec ablation keeps coach proposals as labels: it needs a coach (--coach oracle)".into(),
+            ));
+        }
         if self.collector == "best-of-n" && (self.branching != 1 || self.coach != "none") {
             return Err(Error::Usage(
                 "the best-of-n collector takes neither --branching (it retries instead) nor a coach (--coach none)"
@@ -147,7 +163,8 @@ pub struct GenReport {
     pub batches_resumed: usize,
     pub files_swept: usize,
     pub transitions: u64,
-    /// Coach consultations (magma-gen) in the batches this invocation ran.
+    /// Coach consultations (magma-gen, no-reexec), replacements (cleaner)
+    /// or post-hoc repairs (autotraj) in the batches this invocation ran.
     pub interventions: u64,
 }
 
@@ -250,6 +267,18 @@ pub fn run_collection(
                         }
                         "no-coach" => {
                             iv += collect_no_coach(&mut tr, t, cfg.branching)?.interventions;
+                        }
+                        "no-reexec" => {
+                            let coach = coach.as_deref().expect("validated: no-reexec has a coach");
+                            iv += collect_no_reexec(&mut tr, t, cfg.branching, coach)?.interventions;
+                        }
+                        "cleaner" => {
+                            let coach = coach.as_deref().expect("validated: cleaner has a coach");
+                            iv += collect_cleaner(&mut tr, t, coach)?.replacements;
+                        }
+                        "autotraj" => {
+                            let coach = coach.as_deref().expect("validated: autotraj has a coach");
+                            iv += collect_autotraj(&mut tr, t, coach)?.repairs;
                         }
                         _ => collect_rollout(&mut tr, t)?,
                     }

@@ -19,6 +19,7 @@ pub mod plan;
 pub mod policy;
 pub mod rebuild;
 pub mod record;
+pub mod repair;
 
 pub use error::{Error, Result};
 pub use lake::Lake;

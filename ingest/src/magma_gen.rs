@@ -30,7 +30,8 @@
 //! A candidate is not executed (its `child` stays empty in the intervention
 //! event) when the same action was already taken from the same node (the
 //! failed original, a sibling or an earlier candidate), or when a bound
-//! would be passed. Everything is deterministic: ids in emission order, seeds
+//! would be passed; in the `no-reexec` ablation (`collect_no_reexec`) no
+//! candidate is executed. Everything is deterministic: ids in emission order, seeds
 //! from (run seed, node id), iteration in id order, no hash maps.
 
 use std::collections::{BTreeSet, VecDeque};
@@ -145,6 +146,9 @@ struct Tree<'a, 'r, 's> {
     tr: &'a mut TaskRun<'r, 's>,
     branching: usize,
     coach: Option<&'a dyn Coach>,
+    /// Whether coach candidates are executed (`false`: the `no-reexec`
+    /// ablation, candidates logged as labels with no child).
+    reexecute: bool,
     /// (node, action) of every executed step.
     tried: BTreeSet<(u64, String)>,
     /// Branches started per stage.
@@ -249,7 +253,7 @@ impl Tree<'_, '_, '_> {
                     CandidateKind::Recovery => continue,
                 };
                 let mut child = None;
-                if !self.tried.contains(&action_key(node.id, &p.action)) && self.fits(node) {
+                if self.reexecute && !self.tried.contains(&action_key(node.id, &p.action)) && self.fits(node) {
                     self.restore_check(parent.id, node, p.kind);
                     let origin = match p.kind {
                         CandidateKind::Correction => Origin::CoachCorrection,
@@ -349,12 +353,37 @@ pub fn collect_magma_gen(
     branching: u32,
     coach: Option<&dyn Coach>,
 ) -> Result<TreeReport> {
+    collect_tree(tr, planned, branching, coach, true)
+}
+
+/// The `no-reexec` ablation on one task: the magma-gen tree, with the
+/// coach consulted on every failed branch as usual, but its candidates
+/// logged as labels (interventions whose candidates have no child) and never
+/// executed; so no branch is re-diagnosed and a stage whose policy branches
+/// all fail starves as without a coach.
+pub fn collect_no_reexec(
+    tr: &mut TaskRun<'_, '_>,
+    planned: &PlannedTask,
+    branching: u32,
+    coach: &dyn Coach,
+) -> Result<TreeReport> {
+    collect_tree(tr, planned, branching, Some(coach), false)
+}
+
+fn collect_tree(
+    tr: &mut TaskRun<'_, '_>,
+    planned: &PlannedTask,
+    branching: u32,
+    coach: Option<&dyn Coach>,
+    reexecute: bool,
+) -> Result<TreeReport> {
     let root = tr.start(planned)?;
     let n = tr.spec.stages_len();
     let mut tree = Tree {
         tr,
         branching: branching.clamp(1, BRANCHING_MAX) as usize,
         coach,
+        reexecute,
         tried: BTreeSet::new(),
         stage_branches: vec![0; n],
         report: TreeReport::default(),

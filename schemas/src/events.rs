@@ -58,6 +58,9 @@ pub enum Origin {
     Retry,
     /// A post-hoc repair (autotraj), not re-executed.
     Repair,
+    /// An immediate replacement of the action at which an error became
+    /// visible (cleaner), executed in place of it.
+    Replacement,
 }
 
 impl Origin {
@@ -69,6 +72,7 @@ impl Origin {
             Origin::CoachRecovery => "coach_recovery",
             Origin::Retry => "retry",
             Origin::Repair => "repair",
+            Origin::Replacement => "replacement",
         }
     }
 }

@@ -1,0 +1,259 @@
+//! The correcting baselines of the paper's Appendix "Baseline
+//! Implementations": they use the coach as a corrector but differ from
+//! MAGMA-GEN in the context the corrector sees, in how the corrected step is
+//! located, and in whether the correction is validated by re-execution.
+//!
+//! - `cleaner` (CLEANER-adapted): per stage, the policy runs from the
+//!   stage-start node. At the first detectable error of an attempt (a step
+//!   whose failure class is interface-level: format, invalid call, missing
+//!   action, textual; decision errors that only the stage's end reveals are
+//!   not detectable), the corrector immediately replaces the action at which
+//!   the error became visible: it sees the executed prefix up to and
+//!   including that step (no diagnosis call, one `coach_correction` call),
+//!   its correction is executed from the same parent (origin `Replacement`)
+//!   and the policy continues from there. The erroneous step stays in the
+//!   tree as a dead-end child of that parent, in no rollout. One replacement
+//!   per attempt (the first detectable error); if the stage still fails,
+//!   generation relaunches from the stage start (origin `Retry`, own seeds,
+//!   as `best-of-n`), at most `CLEANER_ATTEMPTS` attempts per subgoal,
+//!   keeping the first successful attempt's prefix. Every replacement is an
+//!   intervention whose one candidate is the executed correction (`child` =
+//!   the replacement's node), `leaf` the node where the error became
+//!   visible, `diagnosed_step` that step's index in the stage.
+//! - `autotraj` (AutoTraj-adapted): one expert rollout per task (the
+//!   `--policy`, `noisy-oracle:large` in the paper); when a stage fails, the
+//!   coach repairs the completed failed trajectory once, post hoc (the usual
+//!   `coach_diagnosis` and `coach_correction` calls), and the repair is
+//!   logged as an intervention whose candidates are never executed
+//!   (`child` = None): the simulator is not restored. `leaf` is the failed
+//!   leaf and `diagnosed_step` the step the repair replaces, so the repaired
+//!   trajectory is the failed one's prefix before that step plus the
+//!   candidate. The task stops at the failed stage.
+
+use magma_replay::episode::{StageVerdict, StepOutcome};
+use magma_replay::rng::derive_seed;
+use magma_schemas::events::{Candidate, CandidateKind, Event, Intervention, Origin, Role};
+use magma_schemas::{Action, FailureClass};
+use serde_json::json;
+
+use crate::coach::{
+    Coach, Diagnosis, FailedStage, StageStep, consult, correction_request, intervention, log_call, proposal_raw,
+};
+use crate::collect::{NodeRef, TaskRun};
+use crate::error::Result;
+use crate::plan::PlannedTask;
+
+/// Attempts per subgoal in `cleaner` (the first plus up to nine relaunches),
+/// each with at most one replacement.
+pub const CLEANER_ATTEMPTS: u32 = 10;
+
+/// One executed step, owned.
+struct Step {
+    parent: NodeRef,
+    action: Action,
+    outcome: StepOutcome,
+    child: NodeRef,
+}
+
+fn stage_steps(steps: &[Step]) -> Vec<StageStep<'_>> {
+    steps
+        .iter()
+        .map(|s| StageStep { parent: &s.parent, action: &s.action, outcome: &s.outcome, child: &s.child })
+        .collect()
+}
+
+/// What `cleaner` did for one task.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct CleanerReport {
+    /// Per stage reached: (stage, attempts, whether one succeeded).
+    pub stages: Vec<(u32, u32, bool)>,
+    pub replacements: u64,
+}
+
+/// Whether the corrector can see this step's error as it happens.
+fn detectable(outcome: &StepOutcome) -> bool {
+    outcome.error.is_some_and(FailureClass::is_interface_level)
+}
+
+/// Replaces the last step of `steps` (the one whose error became visible)
+/// by the coach's correction from its parent; logs the call and the
+/// intervention. Returns the replacement's child and outcome.
+fn replace(
+    tr: &mut TaskRun<'_, '_>,
+    coach: &dyn Coach,
+    steps: &[Step],
+    report: &mut CleanerReport,
+) -> Result<(NodeRef, Action, StepOutcome)> {
+    let l = steps.len() - 1;
+    let bad = &steps[l];
+    let class = bad.outcome.error;
+    // The corrector sees the prefix up to the error, not a closed stage: a
+    // verdict of what is visible so far.
+    let verdict = StageVerdict {
+        stage: bad.parent.world.stage(),
+        success: false,
+        failure: class,
+        steps: steps.len() as u32,
+        steps_budget: bad.parent.world.steps_budget(),
+        first_error_step: Some(l as u32),
+        detail: format!("{} visible at step {l}", class.map_or("error", |c| c.name())),
+    };
+    let tools = tr.tools.clone();
+    let stage = FailedStage { tools: &tools, steps: stage_steps(steps), verdict: &verdict };
+    let diagnosis = Diagnosis {
+        failure_class: class,
+        step: l as u32,
+        diagnosis: format!(
+            "{}: step {l} ({}) shows the error; it is replaced immediately.",
+            class.map_or("error", |c| c.name()),
+            bad.action.render()
+        ),
+    };
+    let seed = derive_seed(tr.run_seed, "coach", bad.child.id);
+    let model = coach.model();
+    let request = correction_request(&model, &stage, &diagnosis);
+    let proposal = coach
+        .propose(&stage, &diagnosis, seed)
+        .into_iter()
+        .find(|p| p.kind == CandidateKind::Correction)
+        .expect("the coach always proposes a correction");
+    let answer = json!({ "candidates": [&proposal] });
+    let call = log_call(tr, bad.parent.id, Role::CoachCorrection, &model, request, answer)?;
+    let (child, outcome) =
+        tr.step(&bad.parent, &proposal_raw(&proposal), &proposal.action, Origin::Replacement, Some(call))?;
+    let id = tr.rec.next_intervention();
+    tr.rec.emit(Event::Intervention(Intervention {
+        run: tr.rec.run.clone(),
+        task: tr.rec.task,
+        intervention: id,
+        leaf: bad.child.id,
+        stage: verdict.stage,
+        failure_class: class,
+        diagnosed_step: l as u32,
+        diagnosis: diagnosis.diagnosis.clone(),
+        candidates: vec![Candidate {
+            kind: CandidateKind::Correction,
+            node: bad.parent.id,
+            action: proposal.action.clone(),
+            child: Some(child.id),
+        }],
+        model_calls: vec![call],
+    }))?;
+    report.replacements += 1;
+    Ok((child, proposal.action, outcome))
+}
+
+/// One `cleaner` attempt of a stage from `start`; emits its rollout.
+fn cleaner_attempt(
+    tr: &mut TaskRun<'_, '_>,
+    coach: &dyn Coach,
+    start: &NodeRef,
+    k: u32,
+    report: &mut CleanerReport,
+) -> Result<(NodeRef, bool)> {
+    let mut cur = start.clone();
+    let mut steps: Vec<Step> = Vec::new();
+    let mut replaced = false;
+    loop {
+        let first = cur.id == start.id && k > 0;
+        let (sample, call) = if first {
+            let seed = derive_seed(derive_seed(tr.run_seed, "policy", start.id), "retry", k as u64);
+            tr.sample_seeded(&cur, 1, seed)?.remove(0)
+        } else {
+            tr.sample(&cur, 1)?.remove(0)
+        };
+        let origin = if first { Origin::Retry } else { Origin::PolicySample };
+        let (child, outcome) = tr.step(&cur, &sample.raw, &sample.action, origin, Some(call))?;
+        steps.push(Step { parent: cur.clone(), action: sample.action, outcome, child });
+        if !replaced && detectable(&steps[steps.len() - 1].outcome) {
+            replaced = true;
+            let (child, action, outcome) = replace(tr, coach, &steps, report)?;
+            let bad = steps.pop().expect("the replaced step");
+            steps.push(Step { parent: bad.parent, action, outcome, child });
+        }
+        let last = steps.last().expect("a step");
+        if let Some(v) = last.outcome.closed.clone() {
+            let edges: Vec<(u64, u64)> = steps.iter().map(|s| (s.parent.id, s.child.id)).collect();
+            let leaf = last.child.clone();
+            tr.rollout(start.id, &edges, leaf.id, &v)?;
+            return Ok((leaf, v.success));
+        }
+        cur = last.child.clone();
+    }
+}
+
+/// The `cleaner` collector on one task.
+pub fn collect_cleaner(tr: &mut TaskRun<'_, '_>, planned: &PlannedTask, coach: &dyn Coach) -> Result<CleanerReport> {
+    let mut report = CleanerReport::default();
+    let mut start = tr.start(planned)?;
+    while !start.world.done() {
+        let stage = start.world.stage();
+        let mut next = None;
+        let mut k = 0;
+        while k < CLEANER_ATTEMPTS && next.is_none() {
+            let (leaf, success) = cleaner_attempt(tr, coach, &start, k, &mut report)?;
+            if success {
+                next = Some(leaf);
+            }
+            k += 1;
+        }
+        report.stages.push((stage, k, next.is_some()));
+        let Some(leaf) = next else { break };
+        if !leaf.world.done() {
+            tr.stage_started(&leaf)?;
+        }
+        start = leaf;
+    }
+    Ok(report)
+}
+
+/// What `autotraj` did for one task.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct AutotrajReport {
+    pub stages_succeeded: u32,
+    /// Post-hoc repairs (one per failed trajectory, so 0 or 1).
+    pub repairs: u64,
+    pub candidates: u64,
+}
+
+/// The `autotraj` collector on one task.
+pub fn collect_autotraj(tr: &mut TaskRun<'_, '_>, planned: &PlannedTask, coach: &dyn Coach) -> Result<AutotrajReport> {
+    let mut report = AutotrajReport::default();
+    let mut cur = tr.start(planned)?;
+    let mut steps: Vec<Step> = Vec::new();
+    while !cur.world.done() {
+        let (sample, call) = tr.sample(&cur, 1)?.remove(0);
+        let (child, outcome) = tr.step(&cur, &sample.raw, &sample.action, Origin::PolicySample, Some(call))?;
+        steps.push(Step { parent: cur.clone(), action: sample.action, outcome, child: child.clone() });
+        if let Some(v) = steps.last().and_then(|s| s.outcome.closed.clone()) {
+            let edges: Vec<(u64, u64)> = steps.iter().map(|s| (s.parent.id, s.child.id)).collect();
+            tr.rollout(steps[0].parent.id, &edges, child.id, &v)?;
+            if !v.success {
+                let tools = tr.tools.clone();
+                let stage = FailedStage { tools: &tools, steps: stage_steps(&steps), verdict: &v };
+                let coached = consult(tr, coach, &stage)?;
+                let l = coached.step(&stage);
+                let mut candidates = Vec::new();
+                for p in &coached.proposals {
+                    let node = match p.kind {
+                        CandidateKind::Correction => steps[l].parent.id,
+                        CandidateKind::Recovery if steps[l].outcome.closed.is_none() => steps[l].child.id,
+                        CandidateKind::Recovery => continue,
+                    };
+                    candidates.push(Candidate { kind: p.kind, node, action: p.action.clone(), child: None });
+                }
+                report.candidates += candidates.len() as u64;
+                intervention(tr, &stage, &coached, candidates)?;
+                report.repairs += 1;
+                break;
+            }
+            report.stages_succeeded += 1;
+            steps.clear();
+            if !child.world.done() {
+                tr.stage_started(&child)?;
+            }
+        }
+        cur = child;
+    }
+    Ok(report)
+}

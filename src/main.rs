@@ -68,11 +68,12 @@ enum Command {
         /// rollouts; B>1 trees without a coach), no-coach, cleaner (immediate replacement at the
         /// first visible error, then relaunch, 10 attempts), autotraj (one post-hoc repair of each
         /// failed rollout, not executed), no-reexec (magma-gen with proposals kept as labels).
-        #[arg(long)]
-        collector: String,
+        #[arg(long, required_unless_present = "extend")]
+        collector: Option<String>,
         /// B: policy samples per expanded state (magma-gen, no-coach, no-reexec; expert when > 1).
-        #[arg(long, default_value_t = 1)]
-        branching: u32,
+        /// Default 1; with --extend, the run's.
+        #[arg(long)]
+        branching: Option<u32>,
         /// The coach: oracle or none (default: oracle for magma-gen, cleaner, autotraj and
         /// no-reexec, which need one; none otherwise).
         #[arg(long)]
@@ -96,6 +97,14 @@ enum Command {
         /// Draw no stage perturbations (the no-injection ablation).
         #[arg(long)]
         no_injection: bool,
+        /// Re-execute from the lake: rebuild each --from-node state of the existing run --run by
+        /// replay, expand it with the run's policy and coach, and commit the new branches as a new
+        /// batch of the same run. The same nodes and --branching again add nothing.
+        #[arg(long, requires = "from_node", conflicts_with_all = ["collector", "plan", "tasks", "resume"])]
+        extend: bool,
+        /// A node id to expand (with --extend); repeatable.
+        #[arg(long, value_name = "ID", requires = "extend")]
+        from_node: Vec<u64>,
     },
     /// Lake maintenance.
     Lake {
@@ -205,7 +214,30 @@ fn run(cli: Cli) -> Result<()> {
             jobs,
             resume,
             no_injection,
+            extend,
+            from_node,
         } => {
+            if extend {
+                let lake = Lake::open(&lake)?;
+                let t0 = Instant::now();
+                let r = magma_ingest::extend::extend(&lake, &run, &from_node, branching)?;
+                if r.already {
+                    println!("run {run}: extension {} is already committed; nothing added", r.batch);
+                } else {
+                    println!(
+                        "run {run}: extension {} adds {} nodes, {} transitions, {} branches, {} coach interventions in {:.2} s",
+                        r.batch,
+                        r.nodes,
+                        r.transitions,
+                        r.branches,
+                        r.interventions,
+                        t0.elapsed().as_secs_f64()
+                    );
+                }
+                return Ok(());
+            }
+            let collector = collector.expect("clap: --collector is required without --extend");
+            let branching = branching.unwrap_or(1);
             let plan = match (plan, tasks) {
                 (Some(p), _) => {
                     let text = std::fs::read_to_string(&p).with_context(|| format!("reading plan {}", p.display()))?;

@@ -51,12 +51,24 @@ pub struct TaskRun<'r, 's> {
     /// The state hash each emitted node event carries, by node id: what a
     /// collector restoring a node compares the node's world against.
     pub logged_hashes: BTreeMap<u64, String>,
+    /// Policy seeds that replace the default `(run seed, node)` one for
+    /// some nodes: `gen --extend` samples a logged node anew.
+    pub policy_seeds: BTreeMap<u64, u64>,
 }
 
 impl<'r, 's> TaskRun<'r, 's> {
     pub fn new(rec: &'r mut Recorder<'s>, spec: Arc<TaskSpec>, run_seed: u64, policy: &'r dyn Policy) -> Self {
         let tools = spec.surface_tools();
-        TaskRun { rec, spec, tools, run_seed, policy, stats: TaskStats::default(), logged_hashes: BTreeMap::new() }
+        TaskRun {
+            rec,
+            spec,
+            tools,
+            run_seed,
+            policy,
+            stats: TaskStats::default(),
+            logged_hashes: BTreeMap::new(),
+            policy_seeds: BTreeMap::new(),
+        }
     }
 
     /// Nodes emitted so far for this task.
@@ -116,7 +128,8 @@ impl<'r, 's> TaskRun<'r, 's> {
 
     /// `n` policy samples in `node`, each logged as a model call.
     pub fn sample(&mut self, node: &NodeRef, n: usize) -> Result<Vec<(Sample, u64)>> {
-        let seed = derive_seed(self.run_seed, "policy", node.id);
+        let seed =
+            self.policy_seeds.get(&node.id).copied().unwrap_or_else(|| derive_seed(self.run_seed, "policy", node.id));
         self.sample_seeded(node, n, seed)
     }
 

@@ -66,23 +66,39 @@ impl TaskLog {
     }
 }
 
-fn batch_file(lake: &Lake, run: &str, task: u32) -> Result<PathBuf> {
+/// The MCAP files of every committed batch that holds events of `task`, in
+/// batch order: the task's own batch, then any `--extend` batches.
+fn batch_files(lake: &Lake, run: &str, task: u32) -> Result<Vec<PathBuf>> {
+    let mut out = Vec::new();
     for c in lake.commits(run)? {
         if c.tasks.contains(&task) {
             let f = c.files.iter().find(|f| f.path.ends_with(".mcap")).ok_or_else(|| {
                 Error::corrupt(lake.commits_dir(run), format!("batch {} names no MCAP file", c.batch))
             })?;
-            return Ok(lake.abs(&f.path));
+            out.push(lake.abs(&f.path));
         }
     }
-    Err(Error::Usage(format!("run {run:?} has no committed task {task}")))
+    if out.is_empty() {
+        return Err(Error::Usage(format!("run {run:?} has no committed task {task}")));
+    }
+    Ok(out)
+}
+
+/// Every logged event of one task over all its batches, read through the
+/// chunk index, with the first file's path (for error messages).
+pub fn task_events(lake: &Lake, run: &str, task: u32) -> Result<(PathBuf, Vec<(u64, Event)>)> {
+    let files = batch_files(lake, run, task)?;
+    let (start, end) = task_time_range(task);
+    let mut events = Vec::new();
+    for f in &files {
+        events.extend(read_time_range(f, start, end)?);
+    }
+    Ok((files[0].clone(), events))
 }
 
 /// The logged events of one task, read through the chunk index.
 pub fn task_log(lake: &Lake, run: &str, task: u32) -> Result<TaskLog> {
-    let path = batch_file(lake, run, task)?;
-    let (start, end) = task_time_range(task);
-    let events = read_time_range(&path, start, end)?;
+    let (path, events) = task_events(lake, run, task)?;
     TaskLog::from_events(&path, task, events)
 }
 
@@ -128,17 +144,39 @@ pub struct Verified {
 }
 
 /// Replays every node of `run` (each tree walked once, cloning at branch
-/// points) and stops at the first hash that differs from the log.
+/// points, over all the batches a task's events are in) and stops at the
+/// first hash that differs from the log.
 pub fn verify(lake: &Lake, run: &str) -> Result<Verified> {
     lake.require_run(run)?;
     let mut out = Verified::default();
+    // Tasks by their first batch; a task extended later is verified once,
+    // with its extension batches.
+    let mut files: BTreeMap<u32, Vec<PathBuf>> = BTreeMap::new();
+    let mut order: Vec<(PathBuf, Vec<u32>)> = Vec::new();
     for c in lake.commits(run)? {
         let Some(f) = c.files.iter().find(|f| f.path.ends_with(".mcap")) else { continue };
         let path = lake.abs(&f.path);
-        let events = read_all(&path)?;
+        let mut first = Vec::new();
         for &task in &c.tasks {
+            let seen = files.contains_key(&task);
+            files.entry(task).or_default().push(path.clone());
+            if !seen {
+                first.push(task);
+            }
+        }
+        order.push((path, first));
+    }
+    for (path, tasks) in order {
+        if tasks.is_empty() {
+            continue;
+        }
+        let events = read_all(&path)?;
+        for task in tasks {
             let (start, end) = task_time_range(task);
-            let evs: Vec<(u64, Event)> = events.iter().filter(|(t, _)| *t >= start && *t < end).cloned().collect();
+            let mut evs: Vec<(u64, Event)> = events.iter().filter(|(t, _)| *t >= start && *t < end).cloned().collect();
+            for other in files[&task].iter().skip(1) {
+                evs.extend(read_time_range(other, start, end)?);
+            }
             let log = TaskLog::from_events(&path, task, evs)?;
             out.tasks += 1;
             let mut children: BTreeMap<u64, Vec<&Transition>> = BTreeMap::new();

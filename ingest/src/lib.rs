@@ -9,6 +9,7 @@ pub mod check;
 pub mod coach;
 pub mod collect;
 pub mod error;
+pub mod extend;
 pub mod generate;
 pub mod lake;
 pub mod lake_replay;

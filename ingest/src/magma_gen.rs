@@ -212,6 +212,12 @@ impl Tree<'_, '_, '_> {
 
     /// Expands one stage-start node; returns its successful leaves.
     fn expand(&mut self, parent: &NodeRef) -> Result<Vec<Leaf>> {
+        self.expand_at(&[], parent)
+    }
+
+    /// Expands `parent`, reached from its stage's start by `prefix` (empty
+    /// for a stage-start node); returns the successful leaves.
+    fn expand_at(&mut self, prefix: &[Rc<Step>], parent: &NodeRef) -> Result<Vec<Leaf>> {
         let mut leaves = Vec::new();
         let mut failed: VecDeque<(Path, StageVerdict, u32)> = VecDeque::new();
         if !self.fits(parent) {
@@ -221,7 +227,7 @@ impl Tree<'_, '_, '_> {
             if !self.fits(parent) {
                 break;
             }
-            let path = self.begin(&[], parent, &sample.raw, &sample.action, Origin::PolicySample, Some(call))?;
+            let path = self.begin(prefix, parent, &sample.raw, &sample.action, Origin::PolicySample, Some(call))?;
             let (path, v) = self.finish(path)?;
             self.settle(path, v, 0, &mut leaves, &mut failed);
         }
@@ -354,6 +360,58 @@ pub fn collect_magma_gen(
     coach: Option<&dyn Coach>,
 ) -> Result<TreeReport> {
     collect_tree(tr, planned, branching, coach, true)
+}
+
+/// One logged step on the path to a node that `gen --extend` expands,
+/// rebuilt by replay.
+pub struct LoggedStep {
+    pub parent: NodeRef,
+    pub action: Action,
+    pub outcome: StepOutcome,
+    pub child: NodeRef,
+}
+
+/// `gen --extend`: expands `node` of an existing tree, reached from its
+/// stage's start by `prefix`, as `magma-gen` expands a parent (`B` policy
+/// samples continued to the stage's close, the coach on failed branches,
+/// candidates re-executed unless `reexecute` is false); new rollouts run
+/// from the stage start through `prefix`. `tried` holds the (node, action)
+/// keys of the steps already in the tree (`tried_key`), so no candidate
+/// repeats a logged step. The node bound counts the whole tree (the task
+/// run's `logged_hashes` holds the logged nodes). The stage is not left:
+/// successful leaves are not released into later stages.
+pub fn extend_node(
+    tr: &mut TaskRun<'_, '_>,
+    prefix: Vec<LoggedStep>,
+    node: &NodeRef,
+    branching: u32,
+    coach: Option<&dyn Coach>,
+    reexecute: bool,
+    tried: &mut BTreeSet<(u64, String)>,
+) -> Result<TreeReport> {
+    let n = tr.spec.stages_len();
+    let mut tree = Tree {
+        tr,
+        branching: branching.clamp(1, BRANCHING_MAX) as usize,
+        coach,
+        reexecute,
+        tried: std::mem::take(tried),
+        stage_branches: vec![0; n],
+        report: TreeReport::default(),
+    };
+    let prefix: Vec<Rc<Step>> = prefix
+        .into_iter()
+        .map(|s| Rc::new(Step { parent: s.parent, action: s.action, outcome: s.outcome, child: s.child }))
+        .collect();
+    let leaves = tree.expand_at(&prefix, node)?;
+    tree.report.stages_completed = if leaves.is_empty() { 0 } else { node.world.stage() + 1 };
+    *tried = std::mem::take(&mut tree.tried);
+    Ok(tree.report)
+}
+
+/// The key under which a step taken from `node` is remembered as tried.
+pub fn tried_key(node: u64, action: &Action) -> (u64, String) {
+    action_key(node, action)
 }
 
 /// The `no-reexec` ablation on one task: the magma-gen tree, with the

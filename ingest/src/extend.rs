@@ -1,0 +1,227 @@
+//! `magma gen --extend`: re-execution from the lake (the users'
+//! "replay-to-state for re-execution"). Each named node's state is rebuilt
+//! by folding the logged actions of its path (as `replay state` does; the
+//! hash of every state on the path is checked against the log), then
+//! expanded with the run's policy and coach (from `run.json`) as `magma-gen`
+//! expands a parent (`magma_gen::extend_node`): `B` policy samples continued
+//! to the stage's close, the coach on failed branches, candidates
+//! re-executed (kept as labels for `no-reexec` and `autotraj` runs, whose
+//! candidates are never executed). New rollouts run from the stage start
+//! through the named node, so subtree success over the tree covers them.
+//! The coach reads a failed branch's whole stage, so a correction may hang
+//! under a logged node of the stage before the named one (the parent of the
+//! diagnosed step); every other new node descends from a named node.
+//!
+//! The new events go to one new committed batch of the same run,
+//! `extend-<digest>` (blake3 of the sorted node ids and `B`), whose commit
+//! lists the tasks it touches. Ids and the clock continue each task's
+//! sequences after everything logged (`record::Used`), so they never collide
+//! with the task's earlier batches, and stay inside the task's clock slot.
+//! The named node's first samples are seeded from (run seed, node, the
+//! batch digest) instead of (run seed, node), so they are new samples, not
+//! the logged ones; every later draw is seeded from the new node ids as in
+//! any run. Extending again with the same nodes and `B` finds the batch
+//! committed and adds nothing.
+//!
+//! Everything is checked before anything is written: an unknown run, an
+//! unknown node or a node whose task is finished is a usage error.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::sync::Arc;
+
+use magma_replay::rng::derive_seed;
+use magma_replay::{TaskSpec, World};
+use magma_schemas::canonical_json;
+use magma_schemas::chat::{action_message, observation_message, system_message};
+use magma_schemas::events::{Event, Transition, task_of_id};
+use serde_json::{Value, json};
+
+use crate::batch::BatchWriter;
+use crate::coach::parse_coach;
+use crate::collect::{NodeRef, TaskRun};
+use crate::error::{Error, Result};
+use crate::lake::Lake;
+use crate::lake_replay::task_events;
+use crate::magma_gen::{BRANCHING_MAX, LoggedStep, extend_node, tried_key};
+use crate::policy::parse_policy;
+use crate::record::{Recorder, Used};
+
+/// What one `gen --extend` did.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct Extended {
+    pub batch: String,
+    /// The same extension was already committed: nothing was written.
+    pub already: bool,
+    pub nodes: u64,
+    pub transitions: u64,
+    pub branches: u64,
+    pub interventions: u64,
+}
+
+/// One task's logged events, indexed for extension.
+struct Logged {
+    spec: Arc<TaskSpec>,
+    events: Vec<(u64, Event)>,
+    /// child -> the transition that produced it
+    transitions: BTreeMap<u64, Transition>,
+    hashes: BTreeMap<u64, String>,
+    stage_starts: BTreeSet<u64>,
+}
+
+fn logged(lake: &Lake, run: &str, task: u32) -> Result<Logged> {
+    let (path, events) = task_events(lake, run, task)?;
+    let mut spec = None;
+    let mut transitions = BTreeMap::new();
+    let mut hashes = BTreeMap::new();
+    let mut stage_starts = BTreeSet::new();
+    for (_, e) in &events {
+        match e {
+            Event::TaskStarted(t) => {
+                let s: TaskSpec = serde_json::from_value(t.spec.clone())
+                    .map_err(|e| Error::corrupt(&path, format!("task {task}: bad spec: {e}")))?;
+                spec = Some(Arc::new(s));
+            }
+            Event::Node(n) => {
+                hashes.insert(n.node, n.state_hash.clone());
+            }
+            Event::Transition(t) => {
+                transitions.insert(t.child, t.clone());
+            }
+            Event::StageStarted(s) => {
+                stage_starts.insert(s.node);
+            }
+            _ => {}
+        }
+    }
+    let spec = spec.ok_or_else(|| Error::corrupt(&path, format!("task {task} has no task_started event")))?;
+    Ok(Logged { spec, events, transitions, hashes, stage_starts })
+}
+
+/// The states from the task's root to `node` rebuilt by replay (hashes
+/// checked), as the steps of `node`'s stage and the node itself.
+fn path_to(log: &Logged, node: u64, tools: &[magma_schemas::ToolSpec]) -> Result<(Vec<LoggedStep>, NodeRef)> {
+    let mut chain = Vec::new();
+    let mut cur = node;
+    while let Some(t) = log.transitions.get(&cur) {
+        chain.push(t);
+        cur = t.node;
+        if chain.len() > log.transitions.len() {
+            return Err(Error::Usage(format!("node {node}: the logged parents form a cycle")));
+        }
+    }
+    chain.reverse();
+    let world = World::new(log.spec.clone());
+    let mut messages = vec![system_message(tools)];
+    messages.extend(observation_message(&world.instruction_observation(), None));
+    let mut at = NodeRef { id: cur, world, depth: 0, messages };
+    let mut steps: Vec<LoggedStep> = Vec::new();
+    for t in chain {
+        let mut world = at.world.clone();
+        let outcome = world.step(&t.action);
+        let hash = world.hash().hex();
+        if log.hashes.get(&t.child) != Some(&hash) {
+            return Err(Error::Usage(format!("node {}: the replayed state differs from the logged one", t.child)));
+        }
+        let call_id = format!("call_{}", at.depth);
+        let mut messages = at.messages.clone();
+        messages.push(action_message(&t.action, &t.raw, &call_id));
+        let obs = world.observation_after(&outcome);
+        let tool_turn = t.action.tool_call().is_some() && outcome.closed.is_none();
+        messages.extend(observation_message(&obs, tool_turn.then_some(call_id.as_str())));
+        let child = NodeRef { id: t.child, world, depth: at.depth + 1, messages };
+        if outcome.closed.is_some() {
+            steps.clear();
+        } else {
+            steps.push(LoggedStep { parent: at.clone(), action: t.action.clone(), outcome, child: child.clone() });
+        }
+        at = child;
+    }
+    Ok((steps, at))
+}
+
+/// The batch an extension writes: a function of its arguments alone.
+pub fn extension_batch(nodes: &[u64], branching: u32) -> (String, u64) {
+    let args = canonical_json(&json!({ "from_nodes": nodes, "branching": branching }));
+    let digest = blake3::hash(args.as_bytes());
+    let b = digest.as_bytes();
+    let marker = u64::from_le_bytes(b[..8].try_into().expect("8 bytes"));
+    (format!("extend-{}", &digest.to_hex()[..16]), marker)
+}
+
+fn config_str<'a>(config: &'a Value, key: &str, run: &str) -> Result<&'a str> {
+    config[key].as_str().ok_or_else(|| Error::Usage(format!("run {run:?}: run.json has no {key:?}")))
+}
+
+/// `gen --extend`: expands `from` (node ids of `run`) with `branching`
+/// samples (default: the run's) and commits the new branches as one batch.
+pub fn extend(lake: &Lake, run: &str, from: &[u64], branching: Option<u32>) -> Result<Extended> {
+    let config = lake.read_run_config(run)?;
+    let collector = config_str(&config, "collector", run)?.to_string();
+    let policy = parse_policy(config_str(&config, "policy", run)?)?;
+    let coach = parse_coach(config_str(&config, "coach", run)?)?;
+    let seed = config["seed"].as_u64().ok_or_else(|| Error::Usage(format!("run {run:?}: run.json has no seed")))?;
+    let b = branching.or(config["branching"].as_u64().map(|b| b as u32)).unwrap_or(1);
+    if b == 0 || b > BRANCHING_MAX {
+        return Err(Error::Usage(format!("--branching must be 1..={BRANCHING_MAX}, got {b}")));
+    }
+    if from.is_empty() {
+        return Err(Error::Usage("--extend needs at least one --from-node ID".into()));
+    }
+    let nodes: Vec<u64> = from.iter().copied().collect::<BTreeSet<u64>>().into_iter().collect();
+    let (batch, marker) = extension_batch(&nodes, b);
+    let mut out = Extended { batch: batch.clone(), ..Extended::default() };
+    if lake.commits(run)?.iter().any(|c| c.batch == batch) {
+        out.already = true;
+        return Ok(out);
+    }
+    // Check every node before writing anything.
+    let mut by_task: BTreeMap<u32, Vec<u64>> = BTreeMap::new();
+    for &n in &nodes {
+        by_task.entry(task_of_id(n)).or_default().push(n);
+    }
+    let mut logs = BTreeMap::new();
+    for (&task, ns) in &by_task {
+        let log = match logged(lake, run, task) {
+            Ok(l) => l,
+            Err(Error::Usage(_)) => return Err(Error::Usage(format!("run {run:?} has no node {}", ns[0]))),
+            Err(e) => return Err(e),
+        };
+        for &n in ns {
+            if !log.hashes.contains_key(&n) {
+                return Err(Error::Usage(format!("run {run:?} has no node {n}")));
+            }
+            let (_, node) = path_to(&log, n, &log.spec.surface_tools())?;
+            if node.world.done() {
+                return Err(Error::Usage(format!("node {n} is the final state of its task: nothing to expand")));
+            }
+        }
+        logs.insert(task, log);
+    }
+    let reexecute = !matches!(collector.as_str(), "no-reexec" | "autotraj");
+    lake.sweep(run)?;
+    let mut w = BatchWriter::begin(lake, run, &batch, by_task.keys().copied().collect())?;
+    for (task, ns) in &by_task {
+        let log = &logs[task];
+        let used = Used::of(*task, &log.events);
+        let mut rec = Recorder::continuing(run, *task, used, &mut w);
+        let mut tr = TaskRun::new(&mut rec, log.spec.clone(), seed, policy.as_ref());
+        tr.logged_hashes = log.hashes.clone();
+        let mut tried: BTreeSet<(u64, String)> =
+            log.transitions.values().map(|t| tried_key(t.node, &t.action)).collect();
+        let before = tr.nodes();
+        for &n in ns {
+            let (prefix, node) = path_to(log, n, &tr.tools)?;
+            tr.policy_seeds.insert(n, derive_seed(derive_seed(seed, "policy", n), "extend", marker));
+            if prefix.is_empty() && !log.stage_starts.contains(&n) {
+                tr.stage_started(&node)?;
+            }
+            let r = extend_node(&mut tr, prefix, &node, b, coach.as_deref(), reexecute, &mut tried)?;
+            out.branches += r.branches;
+            out.interventions += r.interventions;
+        }
+        out.nodes += tr.nodes() - before;
+        out.transitions += tr.stats.transitions;
+    }
+    w.commit()?;
+    Ok(out)
+}

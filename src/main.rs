@@ -260,16 +260,11 @@ fn run(cli: Cli) -> Result<()> {
             cfg.validate()?;
             let lake = Lake::create_or_open(&lake)?;
             let tty = std::io::stderr().is_terminal();
-            let progress = |done: u32, total: u32| {
-                if tty {
-                    eprint!("\r{run}: {done}/{total} tasks");
-                }
-            };
+            let bar = Progress::new(&run, tty);
+            let progress = |done: u32, total: u32| bar.tick(done, total);
             let t0 = Instant::now();
             let r = run_collection(&lake, &cfg, jobs, resume, &progress)?;
-            if tty {
-                eprintln!();
-            }
+            bar.finish();
             let coached =
                 if r.interventions > 0 { format!(", {} coach interventions", r.interventions) } else { String::new() };
             println!(
@@ -548,4 +543,73 @@ fn demo(lake_dir: &Path, tasks: u64) -> Result<()> {
         "   duckdb -c \"select scenario, count(*) from read_parquet('{shown}/tables/tasks/*/*.parquet', hive_partitioning=true) group by 1\""
     );
     Ok(())
+}
+
+/// `magma gen`'s progress on stderr: on a terminal a bar redrawn in place
+/// (tasks done / total, elapsed, rate, estimated time left), at most every
+/// `PROGRESS_REDRAW_MS`; otherwise a plain line every `PROGRESS_LINE_S`
+/// seconds, so short runs print nothing and logs of long ones stay short.
+struct Progress {
+    run: String,
+    tty: bool,
+    t0: Instant,
+    /// (when last drawn, tasks done at the first tick: the rate counts this
+    /// invocation's tasks, not those a resumed run had committed)
+    state: std::sync::Mutex<(Option<Instant>, Option<u32>)>,
+}
+
+const PROGRESS_REDRAW_MS: u128 = 100;
+const PROGRESS_LINE_S: u64 = 30;
+const PROGRESS_BAR_WIDTH: usize = 24;
+
+impl Progress {
+    fn new(run: &str, tty: bool) -> Progress {
+        Progress { run: run.to_string(), tty, t0: Instant::now(), state: std::sync::Mutex::new((None, None)) }
+    }
+
+    fn tick(&self, done: u32, total: u32) {
+        let mut st = self.state.lock().unwrap_or_else(|e| e.into_inner());
+        let first = *st.1.get_or_insert(done);
+        let now = Instant::now();
+        let due = match (self.tty, st.0) {
+            (true, None) => true,
+            (true, Some(t)) => now.duration_since(t).as_millis() >= PROGRESS_REDRAW_MS || done == total,
+            (false, last) => now.duration_since(last.unwrap_or(self.t0)).as_secs() >= PROGRESS_LINE_S,
+        };
+        if !due {
+            return;
+        }
+        st.0 = Some(now);
+        let secs = self.t0.elapsed().as_secs_f64();
+        let rate = (done - first.min(done)) as f64 / secs.max(1e-9);
+        let eta = if rate > 0.0 && done < total {
+            format!(", {} left", hms((total - done) as f64 / rate))
+        } else {
+            String::new()
+        };
+        if self.tty {
+            let filled =
+                if total == 0 { PROGRESS_BAR_WIDTH } else { done as usize * PROGRESS_BAR_WIDTH / total as usize };
+            let bar: String = (0..PROGRESS_BAR_WIDTH).map(|i| if i < filled { '#' } else { '-' }).collect();
+            eprint!("\r{} [{bar}] {done}/{total} tasks, {}, {rate:.2} tasks/s{eta}\x1b[K", self.run, hms(secs));
+        } else {
+            eprintln!("{}: {done}/{total} tasks, {}, {rate:.2} tasks/s{eta}", self.run, hms(secs));
+        }
+    }
+
+    fn finish(&self) {
+        if self.tty {
+            eprintln!();
+        }
+    }
+}
+
+/// `1h02m03s`, `2m03s` or `3.4s`.
+fn hms(secs: f64) -> String {
+    let s = secs.round() as u64;
+    match s {
+        _ if s >= 3600 => format!("{}h{:02}m{:02}s", s / 3600, s / 60 % 60, s % 60),
+        _ if s >= 60 => format!("{}m{:02}s", s / 60, s % 60),
+        _ => format!("{secs:.1}s"),
+    }
 }

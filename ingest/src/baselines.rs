@@ -105,3 +105,77 @@ pub fn collect_expert(tr: &mut TaskRun<'_, '_>, planned: &PlannedTask, branching
 pub fn collect_no_coach(tr: &mut TaskRun<'_, '_>, planned: &PlannedTask, branching: u32) -> Result<TreeReport> {
     collect_magma_gen(tr, planned, branching, None)
 }
+
+#[cfg(test)]
+mod tests {
+    use std::sync::Arc;
+
+    use magma_replay::Data;
+    use magma_schemas::ScenarioId;
+    use magma_schemas::events::Event;
+
+    use super::*;
+    use crate::batch::VecSink;
+    use crate::coach::OracleCoach;
+    use crate::policy::{LARGE, NoisyOracle, Profile};
+    use crate::record::Recorder;
+
+    /// A large profile that slips on a rule in every stage and makes no other error.
+    fn always_slipping() -> NoisyOracle {
+        NoisyOracle { profile: Profile { p_rule_slip: 1.0, p_error: 0.0, p_ignore_failure: 0.0, ..LARGE } }
+    }
+
+    fn planned(index: u32) -> PlannedTask {
+        PlannedTask {
+            index,
+            block: "press".into(),
+            scenario: ScenarioId::PressButton,
+            variant: None,
+            preset: None,
+            steps_cap: 20,
+        }
+    }
+
+    #[test]
+    fn retries_repeat_a_rule_slip_and_a_correction_gets_past_it() {
+        let policy = always_slipping();
+        let coach = OracleCoach::infallible();
+        let mut checked = 0;
+        for index in 0..12 {
+            let t = planned(index);
+            let spec = Arc::new(t.spec(0, true, Data::embedded()).expect("a task"));
+            let mut sink = VecSink(Vec::new());
+            let mut rec = Recorder::new("t", index, &mut sink);
+            let mut tr = TaskRun::new(&mut rec, spec.clone(), 0, &policy);
+            let report = collect_best_of_n(&mut tr, &t).expect("collects");
+            let &(stage, attempts, ok) = report.stages.last().expect("a stage");
+            if ok {
+                continue;
+            }
+            // Every attempt failed, and each began with the same slipped move.
+            assert_eq!(attempts, BEST_OF_N);
+            let start = sink.0.iter().find_map(|(_, e)| match e {
+                Event::StageStarted(s) if s.stage == stage => Some(s.node),
+                _ => None,
+            });
+            let firsts: Vec<_> = sink
+                .0
+                .iter()
+                .filter_map(|(_, e)| match e {
+                    Event::Transition(x) if Some(x.node) == start => Some(x.action.clone()),
+                    _ => None,
+                })
+                .collect();
+            assert_eq!(firsts.len(), BEST_OF_N as usize, "task {index}");
+            assert!(firsts.iter().all(|a| *a == firsts[0]), "task {index}: attempts differ: {firsts:?}");
+            // magma-gen's coach corrects the slipped step: the stage is covered.
+            let mut sink = VecSink(Vec::new());
+            let mut rec = Recorder::new("t", index, &mut sink);
+            let mut tr = TaskRun::new(&mut rec, spec, 0, &policy);
+            let tree = collect_magma_gen(&mut tr, &t, 1, Some(&coach)).expect("collects");
+            assert!(tree.stages_completed > stage, "task {index}: magma-gen did not pass stage {stage}: {tree:?}");
+            checked += 1;
+        }
+        assert!(checked >= 3, "only {checked} tasks had a stage best-of-n could not pass");
+    }
+}

@@ -68,13 +68,18 @@ enum Command {
         lake: PathBuf,
         #[arg(long)]
         run: String,
-        /// The collector (this build: rollout, magma-gen, best-of-n, expert, no-coach).
+        /// The collector: rollout, magma-gen, best-of-n (10 retries per subgoal), expert (B=1
+        /// rollouts; B>1 trees without a coach), no-coach, cleaner (immediate replacement at the
+        /// first visible error, then relaunch, 10 attempts), autotraj (one post-hoc repair of each
+        /// failed rollout, not executed), no-reexec (magma-gen with proposals kept as labels).
+        #[arg(long, required_unless_present = "extend")]
+        collector: Option<String>,
+        /// B: policy samples per expanded state (magma-gen, no-coach, no-reexec; expert when > 1).
+        /// Default 1; with --extend, the run's.
         #[arg(long)]
-        collector: String,
-        /// B: policy samples per expanded state (magma-gen, no-coach; expert when > 1).
-        #[arg(long, default_value_t = 1)]
-        branching: u32,
-        /// The coach: oracle or none (default: oracle for magma-gen, none otherwise).
+        branching: Option<u32>,
+        /// The coach: oracle or none (default: oracle for magma-gen, cleaner, autotraj and
+        /// no-reexec, which need one; none otherwise).
         #[arg(long)]
         coach: Option<String>,
         /// A plan file (TOML task blocks).
@@ -96,6 +101,14 @@ enum Command {
         /// Draw no stage perturbations (the no-injection ablation).
         #[arg(long)]
         no_injection: bool,
+        /// Re-execute from the lake: rebuild each --from-node state of the existing run --run by
+        /// replay, expand it with the run's policy and coach, and commit the new branches as a new
+        /// batch of the same run. The same nodes and --branching again add nothing.
+        #[arg(long, requires = "from_node", conflicts_with_all = ["collector", "plan", "tasks", "resume"])]
+        extend: bool,
+        /// A node id to expand (with --extend); repeatable.
+        #[arg(long, value_name = "ID", requires = "extend")]
+        from_node: Vec<u64>,
     },
     /// Lake maintenance.
     Lake {
@@ -124,6 +137,9 @@ enum Command {
         /// Bytes the query's operators may hold before spilling to a temporary directory.
         #[arg(long, value_name = "BYTES", default_value_t = magma_query::session::MEMORY_LIMIT_DEFAULT)]
         memory_limit: usize,
+        /// Worker threads and partitions (default: the machine's cores).
+        #[arg(long, value_name = "N")]
+        threads: Option<usize>,
     },
     /// The paper's Table 2 (collection resources and data yield) for runs side by side.
     Metrics {
@@ -250,9 +266,9 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Demo { lake, out, tasks } => demo(&lake, &out, tasks),
-        Command::Query { lake, sql, format, allow_write, memory_limit } => {
+        Command::Query { lake, sql, format, allow_write, memory_limit, threads } => {
             let format = Format::parse(&format)?;
-            let opts = SessionOptions { memory_limit, ..SessionOptions::default() };
+            let opts = SessionOptions { memory_limit, threads, ..SessionOptions::default() };
             let session = LakeSession::open(&lake, &opts)?;
             let (schema, batches) = session.query(&sql, allow_write)?;
             print!("{}", render(&schema, &batches, format)?);
@@ -287,7 +303,30 @@ fn run(cli: Cli) -> Result<()> {
             jobs,
             resume,
             no_injection,
+            extend,
+            from_node,
         } => {
+            if extend {
+                let lake = Lake::open(&lake)?;
+                let t0 = Instant::now();
+                let r = magma_ingest::extend::extend(&lake, &run, &from_node, branching)?;
+                if r.already {
+                    println!("run {run}: extension {} is already committed; nothing added", r.batch);
+                } else {
+                    println!(
+                        "run {run}: extension {} adds {} nodes, {} transitions, {} branches, {} coach interventions in {:.2} s",
+                        r.batch,
+                        r.nodes,
+                        r.transitions,
+                        r.branches,
+                        r.interventions,
+                        t0.elapsed().as_secs_f64()
+                    );
+                }
+                return Ok(());
+            }
+            let collector = collector.expect("clap: --collector is required without --extend");
+            let branching = branching.unwrap_or(1);
             let plan = match (plan, tasks) {
                 (Some(p), _) => {
                     let text = std::fs::read_to_string(&p).with_context(|| format!("reading plan {}", p.display()))?;
@@ -310,16 +349,11 @@ fn run(cli: Cli) -> Result<()> {
             cfg.validate()?;
             let lake = Lake::create_or_open(&lake)?;
             let tty = std::io::stderr().is_terminal();
-            let progress = |done: u32, total: u32| {
-                if tty {
-                    eprint!("\r{run}: {done}/{total} tasks");
-                }
-            };
+            let bar = Progress::new(&run, tty);
+            let progress = |done: u32, total: u32| bar.tick(done, total);
             let t0 = Instant::now();
             let r = run_collection(&lake, &cfg, jobs, resume, &progress)?;
-            if tty {
-                eprintln!();
-            }
+            bar.finish();
             let coached =
                 if r.interventions > 0 { format!(", {} coach interventions", r.interventions) } else { String::new() };
             println!(
@@ -632,4 +666,73 @@ fn demo(lake_dir: &Path, out: &Path, tasks: u64) -> Result<()> {
     );
     println!("   magma metrics --lake {shown}");
     Ok(())
+}
+
+/// `magma gen`'s progress on stderr: on a terminal a bar redrawn in place
+/// (tasks done / total, elapsed, rate, estimated time left), at most every
+/// `PROGRESS_REDRAW_MS`; otherwise a plain line every `PROGRESS_LINE_S`
+/// seconds, so short runs print nothing and logs of long ones stay short.
+struct Progress {
+    run: String,
+    tty: bool,
+    t0: Instant,
+    /// (when last drawn, tasks done at the first tick: the rate counts this
+    /// invocation's tasks, not those a resumed run had committed)
+    state: std::sync::Mutex<(Option<Instant>, Option<u32>)>,
+}
+
+const PROGRESS_REDRAW_MS: u128 = 100;
+const PROGRESS_LINE_S: u64 = 30;
+const PROGRESS_BAR_WIDTH: usize = 24;
+
+impl Progress {
+    fn new(run: &str, tty: bool) -> Progress {
+        Progress { run: run.to_string(), tty, t0: Instant::now(), state: std::sync::Mutex::new((None, None)) }
+    }
+
+    fn tick(&self, done: u32, total: u32) {
+        let mut st = self.state.lock().unwrap_or_else(|e| e.into_inner());
+        let first = *st.1.get_or_insert(done);
+        let now = Instant::now();
+        let due = match (self.tty, st.0) {
+            (true, None) => true,
+            (true, Some(t)) => now.duration_since(t).as_millis() >= PROGRESS_REDRAW_MS || done == total,
+            (false, last) => now.duration_since(last.unwrap_or(self.t0)).as_secs() >= PROGRESS_LINE_S,
+        };
+        if !due {
+            return;
+        }
+        st.0 = Some(now);
+        let secs = self.t0.elapsed().as_secs_f64();
+        let rate = (done - first.min(done)) as f64 / secs.max(1e-9);
+        let eta = if rate > 0.0 && done < total {
+            format!(", {} left", hms((total - done) as f64 / rate))
+        } else {
+            String::new()
+        };
+        if self.tty {
+            let filled =
+                if total == 0 { PROGRESS_BAR_WIDTH } else { done as usize * PROGRESS_BAR_WIDTH / total as usize };
+            let bar: String = (0..PROGRESS_BAR_WIDTH).map(|i| if i < filled { '#' } else { '-' }).collect();
+            eprint!("\r{} [{bar}] {done}/{total} tasks, {}, {rate:.2} tasks/s{eta}\x1b[K", self.run, hms(secs));
+        } else {
+            eprintln!("{}: {done}/{total} tasks, {}, {rate:.2} tasks/s{eta}", self.run, hms(secs));
+        }
+    }
+
+    fn finish(&self) {
+        if self.tty {
+            eprintln!();
+        }
+    }
+}
+
+/// `1h02m03s`, `2m03s` or `3.4s`.
+fn hms(secs: f64) -> String {
+    let s = secs.round() as u64;
+    match s {
+        _ if s >= 3600 => format!("{}h{:02}m{:02}s", s / 3600, s / 60 % 60, s % 60),
+        _ if s >= 60 => format!("{}m{:02}s", s / 60, s % 60),
+        _ => format!("{secs:.1}s"),
+    }
 }

@@ -9,6 +9,7 @@ pub mod check;
 pub mod coach;
 pub mod collect;
 pub mod error;
+pub mod extend;
 pub mod generate;
 pub mod lake;
 pub mod lake_replay;
@@ -19,6 +20,7 @@ pub mod plan;
 pub mod policy;
 pub mod rebuild;
 pub mod record;
+pub mod repair;
 
 pub use error::{Error, Result};
 pub use lake::Lake;

@@ -30,7 +30,8 @@
 //! A candidate is not executed (its `child` stays empty in the intervention
 //! event) when the same action was already taken from the same node (the
 //! failed original, a sibling or an earlier candidate), or when a bound
-//! would be passed. Everything is deterministic: ids in emission order, seeds
+//! would be passed; in the `no-reexec` ablation (`collect_no_reexec`) no
+//! candidate is executed. Everything is deterministic: ids in emission order, seeds
 //! from (run seed, node id), iteration in id order, no hash maps.
 
 use std::collections::{BTreeSet, VecDeque};
@@ -145,6 +146,9 @@ struct Tree<'a, 'r, 's> {
     tr: &'a mut TaskRun<'r, 's>,
     branching: usize,
     coach: Option<&'a dyn Coach>,
+    /// Whether coach candidates are executed (`false`: the `no-reexec`
+    /// ablation, candidates logged as labels with no child).
+    reexecute: bool,
     /// (node, action) of every executed step.
     tried: BTreeSet<(u64, String)>,
     /// Branches started per stage.
@@ -208,6 +212,12 @@ impl Tree<'_, '_, '_> {
 
     /// Expands one stage-start node; returns its successful leaves.
     fn expand(&mut self, parent: &NodeRef) -> Result<Vec<Leaf>> {
+        self.expand_at(&[], parent)
+    }
+
+    /// Expands `parent`, reached from its stage's start by `prefix` (empty
+    /// for a stage-start node); returns the successful leaves.
+    fn expand_at(&mut self, prefix: &[Rc<Step>], parent: &NodeRef) -> Result<Vec<Leaf>> {
         let mut leaves = Vec::new();
         let mut failed: VecDeque<(Path, StageVerdict, u32)> = VecDeque::new();
         if !self.fits(parent) {
@@ -217,7 +227,7 @@ impl Tree<'_, '_, '_> {
             if !self.fits(parent) {
                 break;
             }
-            let path = self.begin(&[], parent, &sample.raw, &sample.action, Origin::PolicySample, Some(call))?;
+            let path = self.begin(prefix, parent, &sample.raw, &sample.action, Origin::PolicySample, Some(call))?;
             let (path, v) = self.finish(path)?;
             self.settle(path, v, 0, &mut leaves, &mut failed);
         }
@@ -249,7 +259,7 @@ impl Tree<'_, '_, '_> {
                     CandidateKind::Recovery => continue,
                 };
                 let mut child = None;
-                if !self.tried.contains(&action_key(node.id, &p.action)) && self.fits(node) {
+                if self.reexecute && !self.tried.contains(&action_key(node.id, &p.action)) && self.fits(node) {
                     self.restore_check(parent.id, node, p.kind);
                     let origin = match p.kind {
                         CandidateKind::Correction => Origin::CoachCorrection,
@@ -349,12 +359,89 @@ pub fn collect_magma_gen(
     branching: u32,
     coach: Option<&dyn Coach>,
 ) -> Result<TreeReport> {
+    collect_tree(tr, planned, branching, coach, true)
+}
+
+/// One logged step on the path to a node that `gen --extend` expands,
+/// rebuilt by replay.
+pub struct LoggedStep {
+    pub parent: NodeRef,
+    pub action: Action,
+    pub outcome: StepOutcome,
+    pub child: NodeRef,
+}
+
+/// `gen --extend`: expands `node` of an existing tree, reached from its
+/// stage's start by `prefix`, as `magma-gen` expands a parent (`B` policy
+/// samples continued to the stage's close, the coach on failed branches,
+/// candidates re-executed unless `reexecute` is false); new rollouts run
+/// from the stage start through `prefix`. `tried` holds the (node, action)
+/// keys of the steps already in the tree (`tried_key`), so no candidate
+/// repeats a logged step. The node bound counts the whole tree (the task
+/// run's `logged_hashes` holds the logged nodes). The stage is not left:
+/// successful leaves are not released into later stages.
+pub fn extend_node(
+    tr: &mut TaskRun<'_, '_>,
+    prefix: Vec<LoggedStep>,
+    node: &NodeRef,
+    branching: u32,
+    coach: Option<&dyn Coach>,
+    reexecute: bool,
+    tried: &mut BTreeSet<(u64, String)>,
+) -> Result<TreeReport> {
+    let n = tr.spec.stages_len();
+    let mut tree = Tree {
+        tr,
+        branching: branching.clamp(1, BRANCHING_MAX) as usize,
+        coach,
+        reexecute,
+        tried: std::mem::take(tried),
+        stage_branches: vec![0; n],
+        report: TreeReport::default(),
+    };
+    let prefix: Vec<Rc<Step>> = prefix
+        .into_iter()
+        .map(|s| Rc::new(Step { parent: s.parent, action: s.action, outcome: s.outcome, child: s.child }))
+        .collect();
+    let leaves = tree.expand_at(&prefix, node)?;
+    tree.report.stages_completed = if leaves.is_empty() { 0 } else { node.world.stage() + 1 };
+    *tried = std::mem::take(&mut tree.tried);
+    Ok(tree.report)
+}
+
+/// The key under which a step taken from `node` is remembered as tried.
+pub fn tried_key(node: u64, action: &Action) -> (u64, String) {
+    action_key(node, action)
+}
+
+/// The `no-reexec` ablation on one task: the magma-gen tree, with the
+/// coach consulted on every failed branch as usual, but its candidates
+/// logged as labels (interventions whose candidates have no child) and never
+/// executed; so no branch is re-diagnosed and a stage whose policy branches
+/// all fail starves as without a coach.
+pub fn collect_no_reexec(
+    tr: &mut TaskRun<'_, '_>,
+    planned: &PlannedTask,
+    branching: u32,
+    coach: &dyn Coach,
+) -> Result<TreeReport> {
+    collect_tree(tr, planned, branching, Some(coach), false)
+}
+
+fn collect_tree(
+    tr: &mut TaskRun<'_, '_>,
+    planned: &PlannedTask,
+    branching: u32,
+    coach: Option<&dyn Coach>,
+    reexecute: bool,
+) -> Result<TreeReport> {
     let root = tr.start(planned)?;
     let n = tr.spec.stages_len();
     let mut tree = Tree {
         tr,
         branching: branching.clamp(1, BRANCHING_MAX) as usize,
         coach,
+        reexecute,
         tried: BTreeSet::new(),
         stage_branches: vec![0; n],
         report: TreeReport::default(),

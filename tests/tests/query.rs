@@ -23,6 +23,26 @@ fn duckdb_recomputes_subtree_success_and_selection_identically() {
     let dir = scratch("query", "duckdb");
     let l = dir.to_str().unwrap();
     generate(l, "mg", "magma-gen", &["--seed", "3"]);
+    // An extension batch too (nodes named out of task order): its files
+    // must keep the declared order and its branches count like the others.
+    let r = run(
+        BIN,
+        &[
+            "gen",
+            "--lake",
+            l,
+            "--run",
+            "mg",
+            "--extend",
+            "--from-node",
+            "8589934595",
+            "--from-node",
+            "4294967297",
+            "--branching",
+            "2",
+        ],
+    );
+    assert_eq!(r.code, 0, "{r:?}");
     generate(l, "b2", "magma-gen", &["--seed", "4", "--branching", "2"]);
     generate(l, "bon", "best-of-n", &["--policy", "noisy-oracle:large"]);
     let out = Command::new(python_env())
@@ -181,15 +201,21 @@ fn a_sort_beyond_the_memory_limit_spills_and_gives_the_same_rows() {
     let plan = workspace_root().join("bench/plans/symbolic.toml");
     let r = run(BIN, &["gen", "--lake", l, "--run", "r", "--collector", "rollout", "--plan", plan.to_str().unwrap()]);
     assert_eq!(r.code, 0, "{r:?}");
-    // About 2 MB of requests to sort under a 6 MB limit, which the sort's
-    // merge reservation and buffers share.
+    // About 2 MB of requests to sort, on one partition, under a limit of
+    // 1.7 times their size: the sort must spill, and still return every row
+    // in order. (Two partitions need more: their merge holds a batch of
+    // each; DataFusion's external sort of wide strings is fragile near the
+    // limit, apache/datafusion#12136.)
+    let bytes = query_json(BIN, l, "SELECT SUM(LENGTH(request)) AS n FROM model_calls")[0]["n"].as_u64().unwrap();
+    let limit = (bytes * 17 / 10).to_string();
     let sql = "SELECT call, request FROM model_calls ORDER BY request, call";
     let free = run(BIN, &["query", "--lake", l, "--format", "csv", sql]);
-    let tight = run(BIN, &["query", "--lake", l, "--format", "csv", "--memory-limit", "6000000", sql]);
+    let tight = run(BIN, &["query", "--lake", l, "--format", "csv", "--threads", "1", "--memory-limit", &limit, sql]);
     assert_eq!(tight.code, 0, "{tight:?}");
     assert!(free.stdout == tight.stdout, "the spilled sort returned other rows");
     let explain = format!("EXPLAIN ANALYZE {sql}");
-    let e = run(BIN, &["query", "--lake", l, "--memory-limit", "6000000", &explain]);
+    let e = run(BIN, &["query", "--lake", l, "--threads", "1", "--memory-limit", &limit, &explain]);
+    assert_eq!(e.code, 0, "{e:?}");
     let spills: u64 = e
         .stdout
         .split("spill_count=")

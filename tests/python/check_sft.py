@@ -72,6 +72,7 @@ summary["columns"] = ds.column_names
 for i, r in enumerate(ds):
     check_row(r, i)
 summary["origins"] = sorted(set(ds["origin"]))
+summary["sources"] = sorted(set(ds["source"]))
 summary["scenarios"] = sorted(set(ds["scenario"]))
 summary["files"] = [os.path.basename(f) for f in parquet_files + jsonl_files]
 json.dump(summary, sys.stdout)

@@ -112,3 +112,44 @@ fn export_errors_are_one_line() {
     );
     assert!(!out.exists(), "a failed export wrote {}", out.display());
 }
+
+#[test]
+fn unvalidated_labels_of_autotraj_and_no_reexec_export_as_such() {
+    let dir = scratch("export", "labels");
+    let lake = dir.join("lake");
+    let l = lake.to_str().unwrap();
+    for (run_name, collector, policy) in [
+        ("at", "autotraj", "noisy-oracle:large"),
+        ("nr", "no-reexec", "noisy-oracle:small"),
+        ("cl", "cleaner", "noisy-oracle:large"),
+    ] {
+        let r = run(
+            BIN,
+            &["gen", "--lake", l, "--run", run_name, "--collector", collector, "--policy", policy, "--tasks", "42"],
+        );
+        assert_eq!(r.code, 0, "{r:?}");
+    }
+    let counts =
+        query_json(BIN, l, "SELECT run, source, COUNT(*) AS n FROM selected GROUP BY run, source ORDER BY run, source");
+    let n = |run_name: &str, source: &str| {
+        counts.iter().find(|c| c["run"] == run_name && c["source"] == source).map_or(0, |c| c["n"].as_u64().unwrap())
+    };
+    assert!(n("at", "label") > 0 && n("nr", "label") > 0, "{counts:?}");
+    assert_eq!(n("cl", "label"), 0, "cleaner's replacements are executed and validated, never labels");
+    // autotraj labels include prefix steps (with a child) and repairs (without).
+    let at = query_json(
+        BIN,
+        l,
+        "SELECT COUNT(child) AS prefix, COUNT(*) - COUNT(child) AS repairs FROM selected WHERE run = 'at' AND source = 'label'",
+    );
+    assert!(at[0]["prefix"].as_u64().unwrap() > 0 && at[0]["repairs"].as_u64().unwrap() > 0, "{at:?}");
+    for run_name in ["at", "nr"] {
+        let out = dir.join(format!("sft-{run_name}"));
+        let r = run(BIN, &["export", "sft", "--lake", l, "--run", run_name, "--out", out.to_str().unwrap()]);
+        assert_eq!(r.code, 0, "{r:?}");
+        let summary = check_with_datasets(&out);
+        let sources: Vec<String> = serde_json::from_value(summary["sources"].clone()).unwrap();
+        assert_eq!(sources, ["label", "validated"], "{run_name}");
+        assert_eq!(summary["datasets_rows"].as_u64(), Some(n(run_name, "label") + n(run_name, "validated")));
+    }
+}

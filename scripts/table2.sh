@@ -9,8 +9,13 @@ cd "$(dirname "$0")/.."
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-${HOME:-/root}/.cache/magma-lake/target-release}"
 lake="${1:-lake-table2}"
 seeds="${2:-0 1 2 3}"
-cargo build --release --quiet --bin magma
-magma="$CARGO_TARGET_DIR/release/magma"
+# MAGMA_BIN: an existing binary instead of a release build.
+if [ -n "${MAGMA_BIN:-}" ]; then
+  magma="$MAGMA_BIN"
+else
+  cargo build --release --quiet --bin magma
+  magma="$CARGO_TARGET_DIR/release/magma"
+fi
 # The coach stands for the paper's 20B model: its calls count as 20B calls.
 # collector, policy (the paper: the 4B rollout policy for MAGMA-GEN and its
 # ablations, the 20B model for the capacity-privileged baselines).

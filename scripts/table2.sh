@@ -49,7 +49,8 @@ SELECT c.collector, COUNT(*) AS runs,
        ROUND(AVG(k.transitions)) AS transitions,
        ROUND(100 * AVG(c.coverage), 2) AS \"coverage %\",
        ROUND(100 * STDDEV(c.coverage), 2) AS \"sd %\",
+       ROUND(100 * AVG(CAST(c.stages_completed AS DOUBLE) / c.stages_planned), 2) AS \"completed %\",
        ROUND(AVG(k.positives)) AS \"positive examples\",
-       ROUND(100 * SUM(p.validated) / NULLIF(SUM(p.proposed), 0), 1) AS \"validated %\"
+       ROUND(100 * CAST(SUM(p.validated) AS DOUBLE) / NULLIF(SUM(p.proposed), 0), 1) AS \"validated %\"
 FROM stage_coverage c JOIN calls k ON k.run = c.run LEFT JOIN props p ON p.run = c.run
 GROUP BY c.collector ORDER BY \"positive examples\" DESC"

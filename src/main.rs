@@ -12,6 +12,7 @@ use std::io::IsTerminal;
 
 use magma_ingest::Lake;
 use magma_ingest::check::check;
+use magma_ingest::eval::{EvalConfig, Suite, SuiteKind, default_run, run_eval};
 use magma_ingest::generate::{GenConfig, default_coach, run_collection};
 use magma_ingest::lake_replay::{node_state, verify};
 use magma_ingest::plan::Plan;
@@ -92,6 +93,37 @@ enum Command {
         /// Draw no stage perturbations (the no-injection ablation).
         #[arg(long)]
         no_injection: bool,
+        /// SimUser: template (built in) or openai:<base-url>#<model>.
+        #[arg(long, default_value = "template")]
+        simuser: String,
+        /// Tasks (so model requests) in flight at once; never changes the lake's structure.
+        #[arg(long, default_value_t = 1)]
+        concurrency: usize,
+    },
+    /// Run a policy on a fixed evaluation suite and report CSR, CGC and recovery rate.
+    Eval {
+        /// The policy: noisy-oracle:small, noisy-oracle:large or openai:<base-url>#<model>.
+        #[arg(long)]
+        policy: String,
+        /// An embedded suite (held-out, recovery) or a suite file (.toml).
+        #[arg(long)]
+        suite: String,
+        /// The lake the evaluation run is written to.
+        #[arg(long, value_name = "DIR", default_value = "magma-eval-lake")]
+        lake: PathBuf,
+        /// The run name (default: eval-SUITE-POLICY).
+        #[arg(long)]
+        run: Option<String>,
+        /// Only the suite's first N tasks (a quick look; recorded in the run).
+        #[arg(long)]
+        limit: Option<u32>,
+        #[arg(long, default_value_t = 1)]
+        jobs: usize,
+        #[arg(long, default_value_t = 1)]
+        concurrency: usize,
+        /// Print the report as JSON.
+        #[arg(long)]
+        json: bool,
     },
     /// Lake maintenance.
     Lake {
@@ -201,6 +233,8 @@ fn run(cli: Cli) -> Result<()> {
             jobs,
             resume,
             no_injection,
+            simuser,
+            concurrency,
         } => {
             let plan = match (plan, tasks) {
                 (Some(p), _) => {
@@ -220,6 +254,8 @@ fn run(cli: Cli) -> Result<()> {
                 injection: !no_injection,
                 branching,
                 coach,
+                simuser,
+                concurrency,
             };
             cfg.validate()?;
             let lake = Lake::create_or_open(&lake)?;
@@ -246,6 +282,9 @@ fn run(cli: Cli) -> Result<()> {
                 t0.elapsed().as_secs_f64()
             );
             Ok(())
+        }
+        Command::Eval { policy, suite, lake, run, limit, jobs, concurrency, json } => {
+            eval(policy, &suite, &lake, run, limit, jobs, concurrency, json)
         }
         Command::Lake { command: LakeCommand::Rebuild { lake, run } } => {
             let lake = Lake::open(&lake)?;
@@ -478,6 +517,8 @@ fn demo(lake_dir: &Path, tasks: u64) -> Result<()> {
             injection: true,
             branching: 1,
             coach: coach.into(),
+            simuser: "template".into(),
+            concurrency: 1,
         };
         cfg.validate()?;
         let t1 = Instant::now();
@@ -511,5 +552,69 @@ fn demo(lake_dir: &Path, tasks: u64) -> Result<()> {
     println!(
         "   duckdb -c \"select scenario, count(*) from read_parquet('{shown}/tables/tasks/*/*.parquet', hive_partitioning=true) group by 1\""
     );
+    Ok(())
+}
+
+#[allow(clippy::too_many_arguments)]
+fn eval(
+    policy: String,
+    suite: &str,
+    lake: &Path,
+    run: Option<String>,
+    limit: Option<u32>,
+    jobs: usize,
+    concurrency: usize,
+    json: bool,
+) -> Result<()> {
+    let suite = Suite::load(suite)?;
+    let run = run.unwrap_or_else(|| default_run(&suite.name, &policy));
+    let lake = Lake::create_or_open(lake)?;
+    let tty = std::io::stderr().is_terminal();
+    let progress = |done: u32, total: u32| {
+        if tty {
+            eprint!("\r{run}: {done}/{total} tasks");
+        }
+    };
+    let t0 = Instant::now();
+    let cfg = EvalConfig { suite, policy, run: run.clone(), limit, jobs, concurrency };
+    let r = run_eval(&lake, &cfg, &progress)?;
+    if tty {
+        eprintln!();
+    }
+    if json {
+        println!("{}", serde_json::to_string_pretty(&r)?);
+        return Ok(());
+    }
+    let pct = |x: f64| format!("{:.2}%", 100.0 * x);
+    println!(
+        "suite {} ({} tasks), policy {}, run {run} in {}",
+        r.suite,
+        r.overall.tasks,
+        r.policy,
+        lake.root().display()
+    );
+    let row = |name: &str, s: &magma_ingest::eval::Scores| match r.kind {
+        SuiteKind::Episodes => {
+            println!("  {name:<18} {:>5} tasks  CSR {:>7}  CGC {:>7}", s.tasks, pct(s.csr), pct(s.cgc))
+        }
+        SuiteKind::Recovery => println!(
+            "  {name:<18} {:>5} tasks  recovery {:>7} ({} of {} perturbed subgoals)",
+            s.tasks,
+            pct(s.recovery),
+            s.items_succeeded,
+            s.items
+        ),
+    };
+    row("all", &r.overall);
+    for (k, s) in &r.by_scenario {
+        row(k, s);
+    }
+    if r.failed_calls > 0 {
+        println!(
+            "  {} of {} model calls had no usable answer (format failures in the log)",
+            r.failed_calls, r.model_calls
+        );
+    }
+    println!("  scores in {}; {:.2} s", lake.run_dir(&run).join("eval.json").display(), t0.elapsed().as_secs_f64());
     Ok(())
 }

@@ -34,6 +34,7 @@ use serde_json::{Map, Value, json};
 
 use crate::collect::{NodeRef, TaskRun};
 use crate::error::{Error, Result};
+use crate::openai::{Endpoint, Exchange, OpenAiCoach};
 
 /// Default probability that the oracle blames a wrong step.
 pub const P_WRONG_STEP_DEFAULT: f64 = 0.15;
@@ -42,7 +43,12 @@ pub const P_USELESS_DEFAULT: f64 = 0.15;
 /// The model name logged with every oracle-coach call.
 pub const ORACLE_MODEL: &str = "oracle-coach";
 /// The `--coach` values this build has.
-pub const COACHES: &[&str] = &["oracle", "none"];
+pub const COACHES: &[&str] = &["oracle", "none", "openai:<base-url>#<model>"];
+
+/// Whether `spec` is a `--coach` value this build has.
+pub fn is_coach(spec: &str) -> bool {
+    matches!(spec, "oracle" | "none") || Endpoint::is_spec(spec)
+}
 
 /// One step of a failed stage: the state it was taken in, the action, what
 /// the world answered, and the state it led to.
@@ -104,6 +110,19 @@ pub trait Coach: Send + Sync {
     fn diagnose(&self, stage: &FailedStage<'_>, seed: u64) -> Diagnosis;
     /// `q_corr`: candidates at the diagnosed step, in the tool schema.
     fn propose(&self, stage: &FailedStage<'_>, diagnosis: &Diagnosis, seed: u64) -> Vec<Proposal>;
+    /// `diagnose` with what a served model's call exchanged (logged whole).
+    fn diagnose_logged(&self, stage: &FailedStage<'_>, seed: u64) -> (Diagnosis, Option<Exchange>) {
+        (self.diagnose(stage, seed), None)
+    }
+    /// `propose` with what a served model's call exchanged (logged whole).
+    fn propose_logged(
+        &self,
+        stage: &FailedStage<'_>,
+        diagnosis: &Diagnosis,
+        seed: u64,
+    ) -> (Vec<Proposal>, Option<Exchange>) {
+        (self.propose(stage, diagnosis, seed), None)
+    }
 }
 
 /// The privileged, configurably fallible oracle coach.
@@ -300,6 +319,7 @@ pub fn parse_coach(spec: &str) -> Result<Option<Box<dyn Coach>>> {
     match spec {
         "oracle" => Ok(Some(Box::new(OracleCoach::default()))),
         "none" => Ok(None),
+        s if Endpoint::is_spec(s) => Ok(Some(Box::new(OpenAiCoach::parse(s)?))),
         other => Err(Error::Usage(format!("unknown coach {other:?} (known: {})", COACHES.join(", ")))),
     }
 }
@@ -374,14 +394,14 @@ pub fn consult(tr: &mut TaskRun<'_, '_>, coach: &dyn Coach, stage: &FailedStage<
     let seed = derive_seed(tr.run_seed, "coach", leaf);
     let model = coach.model();
     let request = diagnosis_request(&model, stage);
-    let diagnosis = coach.diagnose(stage, seed);
+    let (diagnosis, exchange) = coach.diagnose_logged(stage, seed);
     let answer = serde_json::to_value(&diagnosis).expect("diagnosis serializes");
-    let c0 = log_call(tr, leaf, Role::CoachDiagnosis, &model, request, answer)?;
+    let c0 = log_call(tr, leaf, Role::CoachDiagnosis, &model, request, answer, exchange)?;
     let l = (diagnosis.step as usize).min(stage.steps.len() - 1);
     let request = correction_request(&model, stage, &diagnosis);
-    let proposals = coach.propose(stage, &diagnosis, seed);
+    let (proposals, exchange) = coach.propose_logged(stage, &diagnosis, seed);
     let answer = json!({ "candidates": proposals });
-    let c1 = log_call(tr, stage.steps[l].parent.id, Role::CoachCorrection, &model, request, answer)?;
+    let c1 = log_call(tr, stage.steps[l].parent.id, Role::CoachCorrection, &model, request, answer, exchange)?;
     Ok(Coached { diagnosis, proposals, calls: [c0, c1] })
 }
 
@@ -392,8 +412,15 @@ fn log_call(
     model: &str,
     request: Value,
     answer: Value,
+    exchange: Option<Exchange>,
 ) -> Result<u64> {
     let call = tr.rec.next_call();
+    // A served model's call logs what went over the wire; a built-in coach's,
+    // what it was given and its answer.
+    let (request, response, parse_error, latency_ms, prompt_tokens, completion_tokens) = match exchange {
+        Some(ex) => (ex.request, ex.response, ex.parse_error, ex.latency_ms, ex.prompt_tokens, ex.completion_tokens),
+        None => (request, serde_json::to_string(&answer).expect("answer serializes"), None, 0.0, None, None),
+    };
     tr.rec.emit(Event::ModelCall(ModelCall {
         run: tr.rec.run.clone(),
         task: tr.rec.task,
@@ -402,12 +429,12 @@ fn log_call(
         role,
         model: model.to_string(),
         request,
-        response: serde_json::to_string(&answer).expect("answer serializes"),
+        response,
         parsed: Some(answer),
-        parse_error: None,
-        latency_ms: 0.0,
-        prompt_tokens: None,
-        completion_tokens: None,
+        parse_error,
+        latency_ms,
+        prompt_tokens,
+        completion_tokens,
     }))?;
     Ok(call)
 }

@@ -15,13 +15,14 @@ use magma_schemas::chat::{ChatMessage, action_message, observation_message, syst
 use magma_schemas::events::{
     Event, ModelCall, Node, Origin, Role, Rollout, RolloutEdge, StageStarted, TaskStarted, Transition,
 };
-use magma_schemas::{Action, ToolSpec};
+use magma_schemas::{Action, Observation, ObservationEvent, ToolSpec};
 use serde_json::json;
 
 use crate::error::Result;
 use crate::plan::PlannedTask;
 use crate::policy::{Policy, PolicyRequest, Sample};
 use crate::record::Recorder;
+use crate::simuser::{SimUser, SimUserRequest};
 
 /// A state in the tree being built, with what the policy saw to reach it.
 #[derive(Clone)]
@@ -51,12 +52,27 @@ pub struct TaskRun<'r, 's> {
     /// The state hash each emitted node event carries, by node id: what a
     /// collector restoring a node compares the node's world against.
     pub logged_hashes: BTreeMap<u64, String>,
+    /// A model SimUser realizing each stage's instruction (`None`: the
+    /// template realization the spec holds).
+    pub simuser: Option<&'r dyn SimUser>,
+    /// The instruction text each stage's policy reads, once realized.
+    pub instructions: BTreeMap<u32, String>,
 }
 
 impl<'r, 's> TaskRun<'r, 's> {
     pub fn new(rec: &'r mut Recorder<'s>, spec: Arc<TaskSpec>, run_seed: u64, policy: &'r dyn Policy) -> Self {
         let tools = spec.surface_tools();
-        TaskRun { rec, spec, tools, run_seed, policy, stats: TaskStats::default(), logged_hashes: BTreeMap::new() }
+        TaskRun {
+            rec,
+            spec,
+            tools,
+            run_seed,
+            policy,
+            stats: TaskStats::default(),
+            logged_hashes: BTreeMap::new(),
+            simuser: None,
+            instructions: BTreeMap::new(),
+        }
     }
 
     /// Nodes emitted so far for this task.
@@ -91,7 +107,8 @@ impl<'r, 's> TaskRun<'r, 's> {
             origin: Origin::Root,
         }))?;
         let mut messages = vec![system_message(&self.tools)];
-        messages.extend(observation_message(&world.instruction_observation(), None));
+        let obs = self.realize(world.instruction_observation(), &world, id)?;
+        messages.extend(observation_message(&obs, None));
         let root = NodeRef { id, world, depth: 0, messages };
         self.stage_started(&root)?;
         Ok(root)
@@ -109,7 +126,7 @@ impl<'r, 's> TaskRun<'r, 's> {
             stage_seed: derive_seed(self.spec.seed(), "stage", j as u64),
             steps_min: self.spec.steps_min(j as usize),
             steps_budget: node.world.steps_budget(),
-            instruction: self.spec.instruction(j as usize),
+            instruction: self.instructions.get(&j).cloned().unwrap_or_else(|| self.spec.instruction(j as usize)),
             perturbations: serde_json::to_value(node.world.perturbations()).expect("perturbations"),
         }))
     }
@@ -141,8 +158,9 @@ impl<'r, 's> TaskRun<'r, 's> {
                 node: node.id,
                 role: Role::Policy,
                 model: self.policy.model(),
-                request: request.clone(),
-                response: s.raw.clone(),
+                // A served model's call logs what went over the wire.
+                request: s.exchange.as_ref().map_or_else(|| request.clone(), |e| e.request.clone()),
+                response: s.exchange.as_ref().map_or_else(|| s.raw.clone(), |e| e.response.clone()),
                 parsed: if s.parse_error.is_none() {
                     Some(serde_json::to_value(&s.action).expect("action"))
                 } else {
@@ -208,10 +226,47 @@ impl<'r, 's> TaskRun<'r, 's> {
         let call_id = format!("call_{}", node.depth);
         let mut messages = node.messages.clone();
         messages.push(action_message(action, raw, &call_id));
-        let obs = world.observation_after(&outcome);
+        let obs = self.realize(world.observation_after(&outcome), &world, id)?;
         let tool_turn = action.tool_call().is_some() && outcome.closed.is_none();
         messages.extend(observation_message(&obs, tool_turn.then_some(call_id.as_str())));
         Ok((NodeRef { id, world, depth: node.depth + 1, messages }, outcome))
+    }
+
+    /// The observation with its instruction as SimUser realizes it: once per
+    /// stage (a `simuser` model call about `node`), then the same text for
+    /// every branch. Without a model SimUser, the spec's text as is.
+    fn realize(&mut self, mut obs: Observation, world: &World, node: u64) -> Result<Observation> {
+        let ObservationEvent::Instruction { stage, text } = &mut obs.event else { return Ok(obs) };
+        let Some(simuser) = self.simuser else { return Ok(obs) };
+        if let Some(t) = self.instructions.get(stage) {
+            *text = t.clone();
+            return Ok(obs);
+        }
+        let latent = world.latent();
+        let earlier: Vec<String> = self.instructions.range(..*stage).map(|(_, t)| t.clone()).collect();
+        let req = SimUserRequest { stage: *stage, instruction: text, latent: &latent, earlier: &earlier };
+        let realized = simuser.realize(&req, derive_seed(self.run_seed, "simuser", node));
+        let chosen = realized.text.clone().unwrap_or_else(|| text.clone());
+        let call = self.rec.next_call();
+        let ex = realized.exchange;
+        self.rec.emit(Event::ModelCall(ModelCall {
+            run: self.rec.run.clone(),
+            task: self.rec.task,
+            call,
+            node,
+            role: Role::Simuser,
+            model: simuser.model(),
+            request: ex.as_ref().map_or_else(|| json!({ "stage": stage, "instruction": text }), |e| e.request.clone()),
+            response: ex.as_ref().map_or_else(|| chosen.clone(), |e| e.response.clone()),
+            parsed: realized.text.as_ref().map(|t| json!({ "stage": stage, "instruction": t })),
+            parse_error: ex.as_ref().and_then(|e| e.parse_error.clone()),
+            latency_ms: ex.as_ref().map_or(0.0, |e| e.latency_ms),
+            prompt_tokens: ex.as_ref().and_then(|e| e.prompt_tokens),
+            completion_tokens: ex.as_ref().and_then(|e| e.completion_tokens),
+        }))?;
+        self.instructions.insert(*stage, chosen.clone());
+        *text = chosen;
+        Ok(obs)
     }
 
     /// Emits a rollout from `root` along `edges` to `leaf`.

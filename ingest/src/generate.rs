@@ -15,22 +15,24 @@ use rayon::prelude::*;
 use serde_json::{Value, json};
 
 use crate::baselines::{BEST_OF_N, collect_best_of_n, collect_expert, collect_no_coach};
-use crate::batch::{BatchWriter, EventSink};
-use crate::coach::{COACHES, OracleCoach, parse_coach};
+use crate::batch::{BatchWriter, EventSink, VecSink};
+use crate::coach::{COACHES, OracleCoach, is_coach, parse_coach};
 use crate::collect::{TaskRun, collect_rollout};
+use crate::concurrent::{CONCURRENCY_MAX, Gate, map_ordered};
 use crate::error::{Error, Result};
 use crate::lake::Lake;
 use crate::magma_gen::{BRANCHING_MAX, collect_magma_gen, limits_json};
 use crate::plan::{Plan, PlannedTask};
 use crate::policy::parse_policy;
 use crate::record::Recorder;
+use crate::simuser::parse_simuser;
 
 /// Tasks per batch: the most a killed run can lose per worker.
 pub const BATCH_TASKS: usize = 8;
 /// Bound on `--jobs`.
 pub const JOBS_MAX: usize = 256;
 /// The collectors this build has.
-pub const COLLECTORS: &[&str] = &["rollout", "magma-gen", "best-of-n", "expert", "no-coach"];
+pub const COLLECTORS: &[&str] = &["rollout", "magma-gen", "best-of-n", "expert", "no-coach", "recovery"];
 
 /// The coach a collector uses when `--coach` is not given.
 pub fn default_coach(collector: &str) -> &'static str {
@@ -50,8 +52,13 @@ pub struct GenConfig {
     pub injection: bool,
     /// `B`: policy samples per expanded state.
     pub branching: u32,
-    /// `oracle` or `none`.
+    /// `oracle`, `none` or `openai:<base-url>#<model>`.
     pub coach: String,
+    /// `template` (the built-in SimUser) or `openai:<base-url>#<model>`.
+    pub simuser: String,
+    /// Tasks in flight at once (`--concurrency`); never changes the lake's
+    /// structure, so `run.json` does not record it.
+    pub concurrency: usize,
 }
 
 impl GenConfig {
@@ -74,6 +81,15 @@ impl GenConfig {
         });
         if self.coach == "oracle" {
             v["coach_params"] = OracleCoach::default().params();
+        }
+        // Recorded only when not the default, so earlier run.json files stay
+        // resumable byte for byte.
+        if self.simuser != "template" {
+            v["simuser"] = json!(self.simuser);
+        }
+        let served = [&self.policy, &self.coach, &self.simuser];
+        if served.iter().any(|s| crate::openai::Endpoint::is_spec(s)) {
+            v["openai"] = crate::openai::Settings::from_env().map(|s| s.to_json()).unwrap_or(Value::Null);
         }
         if self.uses_tree() {
             v["limits"] = limits_json();
@@ -113,11 +129,19 @@ impl GenConfig {
                 COLLECTORS.join(", ")
             )));
         }
-        if !COACHES.contains(&self.coach.as_str()) {
+        if !is_coach(&self.coach) {
             return Err(Error::Usage(format!("unknown coach {:?} (known: {})", self.coach, COACHES.join(", "))));
+        }
+        if self.concurrency == 0 || self.concurrency > CONCURRENCY_MAX {
+            return Err(Error::Usage(format!("--concurrency must be 1..={CONCURRENCY_MAX}, got {}", self.concurrency)));
         }
         if self.branching == 0 || self.branching > BRANCHING_MAX {
             return Err(Error::Usage(format!("--branching must be 1..={BRANCHING_MAX}, got {}", self.branching)));
+        }
+        if self.collector == "recovery" && (self.branching != 1 || self.coach != "none") {
+            return Err(Error::Usage(
+                "the recovery collector (magma eval's recovery suite) takes neither --branching nor a coach".into(),
+            ));
         }
         if self.collector == "rollout" && (self.branching != 1 || self.coach != "none") {
             return Err(Error::Usage(
@@ -170,6 +194,7 @@ pub fn run_collection(
     }
     let policy = parse_policy(&cfg.policy)?;
     let coach = parse_coach(&cfg.coach)?;
+    let simuser = parse_simuser(&cfg.simuser)?;
     let config = cfg.to_json();
     let mut report = GenReport::default();
     if lake.has_run(&cfg.run) {
@@ -223,8 +248,13 @@ pub fn run_collection(
     let total = tasks.len() as u32;
     progress(done.load(Ordering::Relaxed), total);
     let data = Data::embedded();
+    // `--concurrency` tasks in flight: enough batch workers, each running up
+    // to a batch's tasks on their own threads; the gate bounds the total.
+    let per_batch = cfg.concurrency.min(BATCH_TASKS);
+    let workers = jobs.max(cfg.concurrency.div_ceil(BATCH_TASKS));
+    let gate = Gate::new(jobs.max(cfg.concurrency));
     let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(jobs)
+        .num_threads(workers)
         .build()
         .map_err(|e| Error::Usage(format!("cannot start {jobs} workers: {e}")))?;
     let counts: Vec<(u64, u64)> = pool.install(|| {
@@ -234,10 +264,12 @@ pub fn run_collection(
                 let mut w =
                     BatchWriter::begin(lake, &cfg.run, &batch_name(*b), chunk.iter().map(|t| t.index).collect())?;
                 let (mut n, mut iv) = (0, 0);
-                for t in chunk.iter() {
+                let run_task = |t: &PlannedTask, sink: &mut dyn EventSink| -> Result<(u64, u64)> {
+                    let (mut n, mut iv) = (0, 0);
                     let spec = Arc::new(t.spec(cfg.seed, cfg.injection, data)?);
-                    let mut rec = Recorder::new(&cfg.run, t.index, &mut w);
+                    let mut rec = Recorder::new(&cfg.run, t.index, sink);
                     let mut tr = TaskRun::new(&mut rec, spec, cfg.seed, policy.as_ref());
+                    tr.simuser = simuser.as_deref();
                     match cfg.collector.as_str() {
                         "magma-gen" => {
                             iv += collect_magma_gen(&mut tr, t, cfg.branching, coach.as_deref())?.interventions;
@@ -251,10 +283,32 @@ pub fn run_collection(
                         "no-coach" => {
                             iv += collect_no_coach(&mut tr, t, cfg.branching)?.interventions;
                         }
+                        "recovery" => crate::eval::collect_recovery(&mut tr, t)?,
                         _ => collect_rollout(&mut tr, t)?,
                     }
                     n += tr.stats.transitions;
                     progress(done.fetch_add(1, Ordering::Relaxed) + 1, total);
+                    Ok((n, iv))
+                };
+                if per_batch <= 1 {
+                    for t in chunk.iter() {
+                        let (dn, div) = gate.with(|| run_task(t, &mut w))?;
+                        (n, iv) = (n + dn, iv + div);
+                    }
+                } else {
+                    // Each task into its own buffer, then into the batch in
+                    // task order.
+                    let buffered = map_ordered(chunk, per_batch, &gate, |t| {
+                        let mut sink = VecSink::default();
+                        run_task(t, &mut sink).map(|c| (sink, c))
+                    });
+                    for r in buffered {
+                        let (sink, (dn, div)) = r?;
+                        for (time, e) in &sink.0 {
+                            w.emit(*time, e)?;
+                        }
+                        (n, iv) = (n + dn, iv + div);
+                    }
                 }
                 w.commit()?;
                 Ok((n, iv))

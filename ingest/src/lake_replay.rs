@@ -9,9 +9,9 @@ use std::path::PathBuf;
 use std::sync::Arc;
 
 use magma_replay::{TaskSpec, World};
-use magma_schemas::Observation;
 use magma_schemas::chat::{ChatMessage, action_message, observation_message, system_message};
 use magma_schemas::events::{Event, Node, Transition, task_of_id, task_time_range};
+use magma_schemas::{Observation, ObservationEvent};
 
 use crate::error::{Error, Result};
 use crate::lake::Lake;
@@ -23,6 +23,8 @@ pub struct TaskLog {
     pub nodes: BTreeMap<u64, Node>,
     /// child -> the transition that produced it
     pub transitions: BTreeMap<u64, Transition>,
+    /// The instruction each stage's policy read (SimUser's realization).
+    pub instructions: BTreeMap<u32, String>,
 }
 
 impl TaskLog {
@@ -30,6 +32,7 @@ impl TaskLog {
         let mut spec = None;
         let mut nodes = BTreeMap::new();
         let mut transitions = BTreeMap::new();
+        let mut instructions = BTreeMap::new();
         for (_, e) in events {
             match e {
                 Event::TaskStarted(t) if t.task == task => {
@@ -43,11 +46,24 @@ impl TaskLog {
                 Event::Transition(t) if t.task == task => {
                     transitions.insert(t.child, t);
                 }
+                Event::StageStarted(s) if s.task == task => {
+                    instructions.insert(s.stage, s.instruction);
+                }
                 _ => {}
             }
         }
         let spec = spec.ok_or_else(|| Error::corrupt(path, format!("task {task} has no task_started event")))?;
-        Ok(TaskLog { spec, nodes, transitions })
+        Ok(TaskLog { spec, nodes, transitions, instructions })
+    }
+
+    /// The observation with its instruction as the policy read it.
+    fn as_read(&self, mut obs: Observation) -> Observation {
+        if let ObservationEvent::Instruction { stage, text } = &mut obs.event
+            && let Some(t) = self.instructions.get(stage)
+        {
+            *text = t.clone();
+        }
+        obs
     }
 
     /// The transitions from the root to `node`, in order.
@@ -104,13 +120,13 @@ pub fn node_state(lake: &Lake, run: &str, node: u64) -> Result<NodeState> {
     let n = log.nodes.get(&node).cloned().ok_or_else(|| Error::Usage(format!("run {run:?} has no node {node}")))?;
     let mut world = World::new(log.spec.clone());
     let mut history = vec![system_message(&log.spec.surface_tools())];
-    history.extend(observation_message(&world.instruction_observation(), None));
-    let mut observation = world.instruction_observation();
+    let mut observation = log.as_read(world.instruction_observation());
+    history.extend(observation_message(&observation, None));
     for (i, t) in log.path(node)?.into_iter().enumerate() {
         let out = world.step(&t.action);
         let call_id = format!("call_{i}");
         history.push(action_message(&t.action, &t.raw, &call_id));
-        observation = world.observation_after(&out);
+        observation = log.as_read(world.observation_after(&out));
         let tool_turn = t.action.tool_call().is_some() && out.closed.is_none();
         history.extend(observation_message(&observation, tool_turn.then_some(call_id.as_str())));
     }

@@ -39,6 +39,8 @@ pub struct Sample {
     pub latency_ms: f64,
     pub prompt_tokens: Option<u32>,
     pub completion_tokens: Option<u32>,
+    /// What went over the wire, for a served model (logged whole).
+    pub exchange: Option<crate::openai::Exchange>,
 }
 
 impl Sample {
@@ -49,7 +51,15 @@ impl Sample {
             Ok(a) => (a, None),
             Err(e) => (Action::Malformed { raw: raw.clone() }, Some(e)),
         };
-        Sample { raw, action, parse_error, latency_ms: 0.0, prompt_tokens: None, completion_tokens: None }
+        Sample {
+            raw,
+            action,
+            parse_error,
+            latency_ms: 0.0,
+            prompt_tokens: None,
+            completion_tokens: None,
+            exchange: None,
+        }
     }
 }
 
@@ -238,7 +248,10 @@ pub fn parse_policy(spec: &str) -> Result<Box<dyn Policy>> {
     match spec {
         "noisy-oracle:small" => Ok(Box::new(NoisyOracle { profile: SMALL })),
         "noisy-oracle:large" => Ok(Box::new(NoisyOracle { profile: LARGE })),
-        other => Err(Error::Usage(format!("unknown policy {other:?} (known: noisy-oracle:small, noisy-oracle:large)"))),
+        s if crate::openai::Endpoint::is_spec(s) => Ok(Box::new(crate::openai::OpenAiPolicy::parse(s)?)),
+        other => Err(Error::Usage(format!(
+            "unknown policy {other:?} (known: noisy-oracle:small, noisy-oracle:large, openai:<base-url>#<model>)"
+        ))),
     }
 }
 

@@ -1,0 +1,731 @@
+//! Real models behind an OpenAI-compatible chat-completions server (vLLM,
+//! Ollama, llama.cpp's server, ...): `openai:<base-url>#<model>` as the
+//! policy, the coach and SimUser.
+//!
+//! The policy gets the task's randomized tools as `tools` and answers with
+//! `tool_calls`, or with the plain-text `<tool_call>{...}</tool_call>` form
+//! Qwen-style templates emit (parsed by `chat::parse_raw`). The coach and
+//! SimUser get the paper's prompts (`data/prompts/`) and answer with JSON or
+//! text.
+//!
+//! Robustness: one timeout per attempt, up to `retries` retries with
+//! exponential backoff on transport errors (timeouts included), 429 and 5xx;
+//! any other status is final. A call that still has no usable answer, or an
+//! answer that does not parse, is logged whole and becomes a format failure
+//! of the policy (a fallback diagnosis or a skipped proposal for the coach,
+//! the template instruction for SimUser); it never stops the run. Every
+//! call's `Exchange` (the request body, every attempt, the final raw body,
+//! wall-clock latency, token counts) goes into its model-call event. The API
+//! key goes into the `Authorization` header only, never into an exchange.
+
+use std::collections::BTreeMap;
+use std::time::{Duration, Instant};
+
+use magma_replay::rng::derive_seed;
+use magma_schemas::chat::{ChatMessage, parse_raw, render_raw, tool_call_from_json};
+use magma_schemas::events::CandidateKind;
+use magma_schemas::{Action, FeedbackStatus, ToolSpec, canonical_json};
+use serde_json::{Value, json};
+
+use crate::coach::{Coach, Diagnosis, FailedStage, Proposal, StageStep};
+use crate::error::{Error, Result};
+use crate::policy::{Policy, PolicyRequest, Sample};
+use crate::prompts::Prompts;
+use crate::simuser::{Realized, SimUser, SimUserRequest};
+
+/// The environment variables the API key is read from, first set one wins.
+pub const API_KEY_ENV: &[&str] = &["MAGMA_API_KEY", "OPENAI_API_KEY"];
+/// Seconds one attempt may take (connect, send, wait, read).
+pub const TIMEOUT_ENV: &str = "MAGMA_OPENAI_TIMEOUT_S";
+/// Retries after the first attempt.
+pub const RETRIES_ENV: &str = "MAGMA_OPENAI_RETRIES";
+/// The first backoff; it doubles per retry up to `BACKOFF_MS_MAX`.
+pub const BACKOFF_ENV: &str = "MAGMA_OPENAI_BACKOFF_MS";
+pub const TEMPERATURE_ENV: &str = "MAGMA_OPENAI_TEMPERATURE";
+pub const MAX_TOKENS_ENV: &str = "MAGMA_OPENAI_MAX_TOKENS";
+
+pub const TIMEOUT_S_DEFAULT: f64 = 120.0;
+pub const RETRIES_DEFAULT: u32 = 4;
+pub const RETRIES_MAX: u32 = 16;
+pub const BACKOFF_MS_DEFAULT: u64 = 500;
+pub const BACKOFF_MS_MAX: u64 = 30_000;
+pub const TEMPERATURE_DEFAULT: f64 = 0.7;
+pub const MAX_TOKENS_DEFAULT: u32 = 512;
+/// Largest response body read; a longer one is a transport error.
+pub const RESPONSE_BYTES_MAX: u64 = 8 << 20;
+
+/// `openai:<base-url>#<model>`.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Endpoint {
+    pub base_url: String,
+    pub model: String,
+}
+
+impl Endpoint {
+    /// Whether `spec` names an OpenAI-compatible endpoint.
+    pub fn is_spec(spec: &str) -> bool {
+        spec.starts_with("openai:")
+    }
+
+    pub fn parse(spec: &str) -> Result<Endpoint> {
+        let usage = |m: &str| Error::Usage(format!("{spec:?}: {m} (expected openai:<base-url>#<model>)"));
+        let rest = spec.strip_prefix("openai:").ok_or_else(|| usage("not an openai: spec"))?;
+        let (url, model) = rest.rsplit_once('#').ok_or_else(|| usage("no #<model>"))?;
+        if model.is_empty() {
+            return Err(usage("empty model name"));
+        }
+        if url.starts_with("https://") {
+            return Err(usage(
+                "this build speaks plain http only (no TLS); serve the model on loopback or a private network",
+            ));
+        }
+        if !url.starts_with("http://") || url.len() <= "http://".len() {
+            return Err(usage("the base URL must start with http://"));
+        }
+        Ok(Endpoint { base_url: url.trim_end_matches('/').to_string(), model: model.to_string() })
+    }
+
+    pub fn url(&self) -> String {
+        format!("{}/chat/completions", self.base_url)
+    }
+
+    /// The spec back, as logged in `model`.
+    pub fn name(&self) -> String {
+        format!("openai:{}#{}", self.base_url, self.model)
+    }
+}
+
+/// Timeouts, retries and sampling settings, from the environment.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Settings {
+    pub timeout: Duration,
+    pub retries: u32,
+    pub backoff_ms: u64,
+    pub temperature: f64,
+    pub max_tokens: u32,
+}
+
+impl Default for Settings {
+    fn default() -> Self {
+        Settings {
+            timeout: Duration::from_secs_f64(TIMEOUT_S_DEFAULT),
+            retries: RETRIES_DEFAULT,
+            backoff_ms: BACKOFF_MS_DEFAULT,
+            temperature: TEMPERATURE_DEFAULT,
+            max_tokens: MAX_TOKENS_DEFAULT,
+        }
+    }
+}
+
+fn env_num<T: std::str::FromStr>(name: &str) -> Result<Option<T>> {
+    match std::env::var(name) {
+        Ok(v) if !v.trim().is_empty() => {
+            v.trim().parse().map(Some).map_err(|_| Error::Usage(format!("{name}={v:?} is not a valid number")))
+        }
+        _ => Ok(None),
+    }
+}
+
+impl Settings {
+    pub fn from_env() -> Result<Settings> {
+        let d = Settings::default();
+        let timeout_s: f64 = env_num(TIMEOUT_ENV)?.unwrap_or(TIMEOUT_S_DEFAULT);
+        if !(timeout_s > 0.0 && timeout_s <= 3600.0) {
+            return Err(Error::Usage(format!("{TIMEOUT_ENV} must be in (0, 3600] seconds")));
+        }
+        let retries = env_num(RETRIES_ENV)?.unwrap_or(d.retries);
+        if retries > RETRIES_MAX {
+            return Err(Error::Usage(format!("{RETRIES_ENV} must be at most {RETRIES_MAX}")));
+        }
+        Ok(Settings {
+            timeout: Duration::from_secs_f64(timeout_s),
+            retries,
+            backoff_ms: env_num::<u64>(BACKOFF_ENV)?.unwrap_or(d.backoff_ms).min(BACKOFF_MS_MAX),
+            temperature: env_num(TEMPERATURE_ENV)?.unwrap_or(d.temperature),
+            max_tokens: env_num(MAX_TOKENS_ENV)?.unwrap_or(d.max_tokens),
+        })
+    }
+
+    /// What `run.json` records.
+    pub fn to_json(&self) -> Value {
+        json!({
+            "timeout_s": self.timeout.as_secs_f64(),
+            "retries": self.retries,
+            "backoff_ms": self.backoff_ms,
+            "temperature": self.temperature,
+            "max_tokens": self.max_tokens,
+        })
+    }
+
+    /// The wait before retry `attempt` (0-based): doubling from
+    /// `backoff_ms`, at least what a 429's `Retry-After` asks, bounded.
+    pub fn backoff(&self, attempt: u32, retry_after_s: Option<u64>) -> Duration {
+        let exp = self.backoff_ms.saturating_mul(1u64 << attempt.min(20));
+        let ms = exp.max(retry_after_s.unwrap_or(0).saturating_mul(1000)).min(BACKOFF_MS_MAX);
+        Duration::from_millis(ms)
+    }
+}
+
+/// One model call as it went over the wire: what the model-call event logs.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Exchange {
+    /// `{"url", "body", "attempts": [{"status", "error", "latency_ms", "body"}]}`.
+    pub request: Value,
+    /// The final raw response body, whole ("" when no attempt got one).
+    pub response: String,
+    /// Why the answer is unusable (transport, status, parse), if it is.
+    pub parse_error: Option<String>,
+    /// Wall clock from the first attempt to the final answer, backoff included.
+    pub latency_ms: f64,
+    pub prompt_tokens: Option<u32>,
+    pub completion_tokens: Option<u32>,
+}
+
+/// The assistant message of a successful completion.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Message {
+    pub content: String,
+    /// `{"name", "arguments"}` of each `tool_calls` entry.
+    pub tool_calls: Vec<Value>,
+}
+
+/// A chat-completions client for one endpoint.
+pub struct Client {
+    pub endpoint: Endpoint,
+    pub settings: Settings,
+    agent: ureq::Agent,
+    key: Option<String>,
+}
+
+impl Client {
+    /// A client with the API key from `API_KEY_ENV`.
+    pub fn new(endpoint: Endpoint, settings: Settings) -> Client {
+        let key = API_KEY_ENV.iter().find_map(|v| std::env::var(v).ok().filter(|k| !k.is_empty()));
+        Client::with_key(endpoint, settings, key)
+    }
+
+    pub fn with_key(endpoint: Endpoint, settings: Settings, key: Option<String>) -> Client {
+        let agent: ureq::Agent = ureq::Agent::config_builder()
+            .timeout_global(Some(settings.timeout))
+            .http_status_as_error(false)
+            .build()
+            .into();
+        Client { endpoint, settings, agent, key }
+    }
+
+    /// POSTs `body` to `/chat/completions` with retries; never fails: the
+    /// outcome is in the exchange and the result.
+    pub fn chat(&self, body: Value) -> (Exchange, std::result::Result<Message, String>) {
+        let url = self.endpoint.url();
+        let text = serde_json::to_string(&body).expect("request serializes");
+        let t0 = Instant::now();
+        let mut attempts = Vec::new();
+        let mut last_body = String::new();
+        let mut outcome: std::result::Result<String, String> = Err("no attempt".into());
+        for attempt in 0..=self.settings.retries {
+            let ta = Instant::now();
+            let mut req = self.agent.post(&url).header("Content-Type", "application/json");
+            if let Some(k) = &self.key {
+                req = req.header("Authorization", &format!("Bearer {k}"));
+            }
+            let (status, got, retry_after, retryable) = match req.send(&text) {
+                Err(e) => (None, Err(format!("transport: {e}")), None, true),
+                Ok(mut resp) => {
+                    let status = resp.status().as_u16();
+                    let retry_after = resp
+                        .headers()
+                        .get("retry-after")
+                        .and_then(|v| v.to_str().ok())
+                        .and_then(|v| v.trim().parse::<u64>().ok());
+                    match resp.body_mut().with_config().limit(RESPONSE_BYTES_MAX).read_to_string() {
+                        Err(e) => (Some(status), Err(format!("transport: reading the body: {e}")), None, true),
+                        Ok(b) => {
+                            let retryable = status == 429 || status >= 500;
+                            (Some(status), Ok(b), retry_after, retryable)
+                        }
+                    }
+                }
+            };
+            let latency_ms = ta.elapsed().as_secs_f64() * 1000.0;
+            let mut a = json!({ "attempt": attempt, "status": status, "latency_ms": latency_ms });
+            match &got {
+                Ok(b) => {
+                    a["body"] = json!(b);
+                    last_body = b.clone();
+                }
+                Err(e) => a["error"] = json!(e),
+            }
+            attempts.push(a);
+            outcome = match (status, got) {
+                (Some(s), Ok(b)) if (200..300).contains(&s) => Ok(b),
+                (Some(s), Ok(b)) => Err(format!("http status {s}: {}", first_line(&b))),
+                (None, Ok(_)) => unreachable!("a body always comes with a status"),
+                (_, Err(e)) => Err(e),
+            };
+            if outcome.is_ok() || !retryable {
+                break;
+            }
+            if attempt < self.settings.retries {
+                std::thread::sleep(self.settings.backoff(attempt, retry_after));
+            }
+        }
+        let latency_ms = t0.elapsed().as_secs_f64() * 1000.0;
+        let tries = attempts.len();
+        let request = json!({ "url": url, "body": body, "attempts": attempts });
+        let mut ex = Exchange {
+            request,
+            response: last_body,
+            parse_error: None,
+            latency_ms,
+            prompt_tokens: None,
+            completion_tokens: None,
+        };
+        let result = match outcome {
+            Err(e) => Err(format!("{e} (after {tries} attempt(s))")),
+            Ok(b) => parse_completion(&b, &mut ex),
+        };
+        if let Err(e) = &result {
+            ex.parse_error = Some(e.clone());
+        }
+        (ex, result)
+    }
+
+    /// The common fields of every request body.
+    fn body(&self, messages: Vec<Value>, seed: u64) -> Value {
+        json!({
+            "model": self.endpoint.model,
+            "messages": messages,
+            "temperature": self.settings.temperature,
+            "max_tokens": self.settings.max_tokens,
+            // Servers take a signed 32- or 64-bit seed; 31 bits fit all.
+            "seed": seed & 0x7fff_ffff,
+        })
+    }
+}
+
+fn first_line(s: &str) -> String {
+    let l = s.lines().next().unwrap_or("");
+    if l.len() > 200 { format!("{}...", &l[..l.floor_char_boundary(200)]) } else { l.to_string() }
+}
+
+/// Reads `choices[0].message` and `usage` from a 2xx body.
+fn parse_completion(body: &str, ex: &mut Exchange) -> std::result::Result<Message, String> {
+    let v: Value = serde_json::from_str(body).map_err(|e| format!("response is not JSON: {e}"))?;
+    let usage = |k: &str| v.pointer(&format!("/usage/{k}")).and_then(Value::as_u64).map(|n| n as u32);
+    ex.prompt_tokens = usage("prompt_tokens");
+    ex.completion_tokens = usage("completion_tokens");
+    let m = v.pointer("/choices/0/message").ok_or("response has no choices[0].message")?;
+    let content = match m.get("content") {
+        None | Some(Value::Null) => String::new(),
+        Some(Value::String(s)) => s.clone(),
+        Some(_) => return Err("choices[0].message.content is not a string".into()),
+    };
+    let mut tool_calls = Vec::new();
+    for c in m.get("tool_calls").and_then(Value::as_array).into_iter().flatten() {
+        let f = c.get("function").ok_or("a tool_calls entry has no function")?;
+        tool_calls.push(json!({ "name": f.get("name"), "arguments": f.get("arguments") }));
+    }
+    Ok(Message { content, tool_calls })
+}
+
+/// Drops a leading `<think>...</think>` block (Qwen3 reasoning).
+pub fn strip_think(s: &str) -> &str {
+    let t = s.trim_start();
+    match (t.strip_prefix("<think>"), t.find("</think>")) {
+        (Some(_), Some(end)) => t[end + "</think>".len()..].trim_start(),
+        _ => s,
+    }
+}
+
+/// The first `{` to the last `}` of `text`, parsed.
+pub fn json_object_in(text: &str) -> std::result::Result<Value, String> {
+    let (Some(a), Some(b)) = (text.find('{'), text.rfind('}')) else {
+        return Err("no JSON object in the answer".into());
+    };
+    if b < a {
+        return Err("no JSON object in the answer".into());
+    }
+    match serde_json::from_str::<Value>(&text[a..=b]) {
+        Ok(v @ Value::Object(_)) => Ok(v),
+        Ok(_) => Err("the answer is not a JSON object".into()),
+        Err(e) => Err(format!("the answer's JSON does not parse: {e}")),
+    }
+}
+
+/// The policy sample a completion becomes: a tool-call reply, a text reply
+/// (with or without `<tool_call>`), or a format failure.
+pub fn sample_of(ex: Exchange, result: std::result::Result<Message, String>) -> Sample {
+    let mut s = match result {
+        Err(e) => Sample {
+            raw: String::new(),
+            action: Action::Malformed { raw: String::new() },
+            parse_error: Some(e),
+            latency_ms: 0.0,
+            prompt_tokens: None,
+            completion_tokens: None,
+            exchange: None,
+        },
+        Ok(m) => {
+            let text = strip_think(&m.content).trim().to_string();
+            match m.tool_calls.as_slice() {
+                [] => Sample::from_raw(text),
+                [c] => match tool_call_from_json(c) {
+                    Ok(call) => {
+                        let action = Action::Turn { text, call: Some(call) };
+                        // The text form a tokenizer sees for the same turn.
+                        let raw = render_raw(&action);
+                        debug_assert_eq!(parse_raw(&raw).as_ref(), Ok(&action));
+                        Sample { raw, action, parse_error: None, ..Sample::from_raw(String::new()) }
+                    }
+                    Err(e) => malformed(&m, format!("tool call: {e}")),
+                },
+                many => malformed(&m, format!("{} tool calls; at most one is allowed", many.len())),
+            }
+        }
+    };
+    s.latency_ms = ex.latency_ms;
+    s.prompt_tokens = ex.prompt_tokens;
+    s.completion_tokens = ex.completion_tokens;
+    let mut ex = ex;
+    if ex.parse_error.is_none() {
+        ex.parse_error = s.parse_error.clone();
+    }
+    s.exchange = Some(ex);
+    s
+}
+
+fn malformed(m: &Message, why: String) -> Sample {
+    let raw = serde_json::to_string(&json!({ "content": m.content, "tool_calls": m.tool_calls })).expect("json");
+    Sample {
+        action: Action::Malformed { raw: raw.clone() },
+        raw,
+        parse_error: Some(why),
+        ..Sample::from_raw(String::new())
+    }
+}
+
+/// `openai:<base-url>#<model>` as the rollout policy.
+pub struct OpenAiPolicy {
+    pub client: Client,
+}
+
+impl OpenAiPolicy {
+    pub fn parse(spec: &str) -> Result<OpenAiPolicy> {
+        Ok(OpenAiPolicy { client: Client::new(Endpoint::parse(spec)?, Settings::from_env()?) })
+    }
+
+    /// The request body for one sample: the policy prompt as the system
+    /// message, then the history the collector built.
+    pub fn request(&self, req: &PolicyRequest<'_>, seed: u64) -> Value {
+        let schemas: Vec<Value> = req.tools.iter().map(ToolSpec::json_schema).collect();
+        let vars = BTreeMap::from([("tools", serde_json::to_string(&schemas).expect("tools"))]);
+        let system = Prompts::embedded().get("policy").render(&vars).system;
+        let mut messages = vec![json!(ChatMessage::new("system", system))];
+        let rest = match req.messages.first() {
+            Some(m) if m.role == "system" => &req.messages[1..],
+            _ => req.messages,
+        };
+        messages.extend(rest.iter().map(|m| json!(m)));
+        let mut body = self.client.body(messages, seed);
+        body["tools"] = json!(schemas);
+        body["tool_choice"] = json!("auto");
+        body
+    }
+}
+
+impl Policy for OpenAiPolicy {
+    fn model(&self) -> String {
+        self.client.endpoint.name()
+    }
+
+    fn sample(&self, req: &PolicyRequest<'_>, n: usize, seed: u64) -> Vec<Sample> {
+        (0..n)
+            .map(|i| {
+                let (ex, result) = self.client.chat(self.request(req, derive_seed(seed, "sample", i as u64)));
+                sample_of(ex, result)
+            })
+            .collect()
+    }
+}
+
+/// `openai:<base-url>#<model>` as the coach: the diagnosis and correction
+/// prompts.
+pub struct OpenAiCoach {
+    pub client: Client,
+}
+
+fn feedback_text(s: &StageStep<'_>) -> String {
+    match &s.outcome.feedback {
+        Some(f) if f.text.is_empty() => f.code.clone(),
+        Some(f) => format!("{} ({})", f.text, f.code),
+        None => "no feedback".into(),
+    }
+}
+
+/// The step's tool call ran and its execution failed: a recovery can react
+/// from the state it left (the oracle coach's rule).
+fn executed_and_failed(s: &StageStep<'_>) -> bool {
+    s.outcome.feedback.as_ref().is_some_and(|f| f.status == FeedbackStatus::Failed)
+}
+
+fn history_text(messages: &[ChatMessage]) -> String {
+    let lines: Vec<String> = messages
+        .iter()
+        .filter(|m| m.role != "system")
+        .map(|m| {
+            let calls: Vec<String> =
+                m.tool_calls.iter().map(|c| format!(" -> {}({})", c.function.name, c.function.arguments)).collect();
+            format!("[{}] {}{}", m.role, m.content.replace('\n', " "), calls.join(""))
+        })
+        .collect();
+    if lines.is_empty() { "(nothing)".into() } else { lines.join("\n") }
+}
+
+/// An action the coach wrote, checked against the tool schema.
+fn coach_action(v: &Value, tools: &[ToolSpec]) -> std::result::Result<Option<Action>, String> {
+    let obj = match v {
+        Value::Null => return Ok(None),
+        Value::Object(o) => o,
+        _ => return Err("not an object".into()),
+    };
+    let text = obj.get("text").and_then(Value::as_str).unwrap_or("").to_string();
+    let call = match obj.get("tool_call") {
+        None | Some(Value::Null) => None,
+        Some(c) => {
+            let call = tool_call_from_json(c)?;
+            let tool = tools
+                .iter()
+                .find(|t| t.name == call.name)
+                .ok_or_else(|| format!("tool {:?} is not in the tool schema", call.name))?;
+            if let Some(k) = call.arguments.keys().find(|k| !tool.params.iter().any(|p| &p.name == *k)) {
+                return Err(format!("tool {:?} has no argument {k:?}", call.name));
+            }
+            Some(call)
+        }
+    };
+    Ok(Some(Action::Turn { text, call }))
+}
+
+impl OpenAiCoach {
+    pub fn parse(spec: &str) -> Result<OpenAiCoach> {
+        Ok(OpenAiCoach { client: Client::new(Endpoint::parse(spec)?, Settings::from_env()?) })
+    }
+
+    fn ask(
+        &self,
+        template: &str,
+        vars: &BTreeMap<&str, String>,
+        seed: u64,
+    ) -> (Exchange, std::result::Result<Value, String>) {
+        let r = Prompts::embedded().get(template).render(vars);
+        let mut messages = vec![json!(ChatMessage::new("system", r.system))];
+        messages.extend(r.user.map(|u| json!(ChatMessage::new("user", u))));
+        let (ex, result) = self.client.chat(self.client.body(messages, seed));
+        let parsed = result.and_then(|m| json_object_in(strip_think(&m.content)));
+        (ex, parsed)
+    }
+}
+
+impl Coach for OpenAiCoach {
+    fn model(&self) -> String {
+        self.client.endpoint.name()
+    }
+
+    fn diagnose(&self, stage: &FailedStage<'_>, seed: u64) -> Diagnosis {
+        self.diagnose_logged(stage, seed).0
+    }
+
+    fn propose(&self, stage: &FailedStage<'_>, diagnosis: &Diagnosis, seed: u64) -> Vec<Proposal> {
+        self.propose_logged(stage, diagnosis, seed).0
+    }
+
+    fn diagnose_logged(&self, stage: &FailedStage<'_>, seed: u64) -> (Diagnosis, Option<Exchange>) {
+        let start = stage.start();
+        let j = stage.verdict.stage as usize;
+        let steps: Vec<String> = stage
+            .steps
+            .iter()
+            .enumerate()
+            .map(|(i, s)| {
+                let validity = if s.outcome.valid { "valid" } else { "invalid" };
+                let class = s.outcome.error.map(|c| format!(", {}", c.name())).unwrap_or_default();
+                format!("{i}: {} -> {} [{validity}{class}]", s.action.render(), feedback_text(s))
+            })
+            .collect();
+        let vars = BTreeMap::from([
+            ("instruction", start.world.spec().instruction(j)),
+            ("failure_class", stage.failure_class().map_or("unknown", |c| c.name()).to_string()),
+            (
+                "verdict",
+                if stage.verdict.detail.is_empty() {
+                    "the subgoal failed".into()
+                } else {
+                    stage.verdict.detail.clone()
+                },
+            ),
+            ("privileged", canonical_json(&start.world.latent())),
+            ("steps", steps.join("\n")),
+            ("step_max", (stage.steps.len() - 1).to_string()),
+        ]);
+        let (mut ex, parsed) = self.ask("coach_diagnosis", &vars, derive_seed(seed, "diagnosis", 0));
+        let n = stage.steps.len();
+        let got = parsed.and_then(|v| {
+            let step = v.get("step").and_then(Value::as_u64).ok_or("no integer \"step\"")?;
+            if step as usize >= n {
+                return Err(format!("step {step} is outside the subgoal (0 to {})", n - 1));
+            }
+            let text = v.get("diagnosis").and_then(Value::as_str).unwrap_or("").to_string();
+            Ok((step as u32, text))
+        });
+        let diagnosis = match got {
+            Ok((step, text)) => Diagnosis { failure_class: stage.failure_class(), step, diagnosis: text },
+            // Fallback: the step where the failure showed; re-execution
+            // decides whether a proposal there helps.
+            Err(e) => {
+                ex.parse_error = Some(e.clone());
+                Diagnosis {
+                    failure_class: stage.failure_class(),
+                    step: (n - 1) as u32,
+                    diagnosis: format!("(no usable diagnosis: {e}; defaulting to the last step)"),
+                }
+            }
+        };
+        (diagnosis, Some(ex))
+    }
+
+    fn propose_logged(
+        &self,
+        stage: &FailedStage<'_>,
+        diagnosis: &Diagnosis,
+        seed: u64,
+    ) -> (Vec<Proposal>, Option<Exchange>) {
+        let l = (diagnosis.step as usize).min(stage.steps.len() - 1);
+        let s = &stage.steps[l];
+        let j = stage.verdict.stage as usize;
+        let recovery_allowed = executed_and_failed(s) && s.outcome.closed.is_none();
+        let schemas: Vec<Value> = stage.tools.iter().map(ToolSpec::json_schema).collect();
+        let vars = BTreeMap::from([
+            ("instruction", stage.start().world.spec().instruction(j)),
+            ("privileged", canonical_json(&s.parent.world.latent())),
+            ("diagnosis", diagnosis.diagnosis.clone()),
+            ("step", l.to_string()),
+            ("history", history_text(&s.parent.messages)),
+            ("action", s.action.render()),
+            ("feedback", feedback_text(s)),
+            ("tools", serde_json::to_string(&schemas).expect("tools")),
+            (
+                "recovery",
+                if recovery_allowed {
+                    "Its execution failed, so also propose a \"recovery\": the action to take right after it, from the \
+                     state it left."
+                        .into()
+                } else {
+                    "Set \"recovery\" to null.".to_string()
+                },
+            ),
+        ]);
+        let (mut ex, parsed) = self.ask("coach_correction", &vars, derive_seed(seed, "correction", 0));
+        let mut out = Vec::new();
+        let mut notes = Vec::new();
+        match parsed {
+            Err(e) => notes.push(e),
+            Ok(v) => {
+                for (key, kind) in [("correction", CandidateKind::Correction), ("recovery", CandidateKind::Recovery)] {
+                    if kind == CandidateKind::Recovery && !recovery_allowed {
+                        continue;
+                    }
+                    match coach_action(v.get(key).unwrap_or(&Value::Null), stage.tools) {
+                        Ok(Some(action)) => out.push(Proposal { kind, action }),
+                        Ok(None) => {}
+                        Err(e) => notes.push(format!("{key} skipped: {e}")),
+                    }
+                }
+            }
+        }
+        if !notes.is_empty() {
+            ex.parse_error = Some(notes.join("; "));
+        }
+        (out, Some(ex))
+    }
+}
+
+/// `openai:<base-url>#<model>` as SimUser: rewrites each stage's instruction.
+pub struct OpenAiSimUser {
+    pub client: Client,
+}
+
+impl OpenAiSimUser {
+    pub fn parse(spec: &str) -> Result<OpenAiSimUser> {
+        Ok(OpenAiSimUser { client: Client::new(Endpoint::parse(spec)?, Settings::from_env()?) })
+    }
+}
+
+impl SimUser for OpenAiSimUser {
+    fn model(&self) -> String {
+        self.client.endpoint.name()
+    }
+
+    fn realize(&self, req: &SimUserRequest<'_>, seed: u64) -> Realized {
+        let dialogue = if req.earlier.is_empty() {
+            "(none)".to_string()
+        } else {
+            req.earlier.iter().map(|s| format!("- {s}")).collect::<Vec<_>>().join("\n")
+        };
+        let vars = BTreeMap::from([
+            ("instruction", req.instruction.to_string()),
+            ("latent", canonical_json(req.latent)),
+            ("dialogue", dialogue),
+        ]);
+        let r = Prompts::embedded().get("simuser").render(&vars);
+        let mut messages = vec![json!(ChatMessage::new("system", r.system))];
+        messages.extend(r.user.map(|u| json!(ChatMessage::new("user", u))));
+        let (mut ex, result) = self.client.chat(self.client.body(messages, seed));
+        let text = match result {
+            Ok(m) => {
+                let t = strip_think(&m.content).trim().trim_matches('"').trim().to_string();
+                if t.is_empty() {
+                    ex.parse_error = Some("empty instruction; the template's is kept".into());
+                    None
+                } else {
+                    Some(t)
+                }
+            }
+            Err(_) => None,
+        };
+        Realized { text, exchange: Some(ex) }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn endpoints_parse() {
+        let e = Endpoint::parse("openai:http://127.0.0.1:8000/v1/#qwen3-4b").unwrap();
+        assert_eq!(e.url(), "http://127.0.0.1:8000/v1/chat/completions");
+        assert_eq!(e.name(), "openai:http://127.0.0.1:8000/v1#qwen3-4b");
+        // A model name may itself hold '#'-free tags like ':'.
+        assert_eq!(Endpoint::parse("openai:http://h:11434/v1#qwen3:4b").unwrap().model, "qwen3:4b");
+        for bad in ["openai:http://h/v1", "openai:http://h/v1#", "openai:ftp://h#m", "openai:https://h/v1#m", "x"] {
+            assert!(Endpoint::parse(bad).is_err(), "{bad}");
+        }
+    }
+
+    #[test]
+    fn backoff_doubles_honours_retry_after_and_is_bounded() {
+        let s = Settings { backoff_ms: 100, ..Settings::default() };
+        let ms: Vec<u128> = (0..4).map(|a| s.backoff(a, None).as_millis()).collect();
+        assert_eq!(ms, [100, 200, 400, 800]);
+        assert_eq!(s.backoff(0, Some(2)).as_millis(), 2000);
+        assert_eq!(s.backoff(30, None).as_millis(), BACKOFF_MS_MAX as u128);
+    }
+
+    #[test]
+    fn think_blocks_and_json_in_text() {
+        assert_eq!(strip_think("<think>hmm {x}</think>\n{\"step\": 1}"), "{\"step\": 1}");
+        assert_eq!(json_object_in("Sure: {\"step\": 2, \"diagnosis\": \"x\"} ok").unwrap()["step"], 2);
+        assert!(json_object_in("no json").is_err());
+        assert!(json_object_in("{broken").is_err());
+    }
+}

@@ -1,0 +1,170 @@
+//! A scripted OpenAI-compatible server on loopback, for the tests and the
+//! throughput benchmark: `127.0.0.1:0`, one thread per connection, one
+//! request per connection (`Connection: close`). A responder decides each
+//! reply from the request's index and body; every request is recorded with
+//! its `Authorization` header.
+
+use std::io::{BufRead, BufReader, Read, Write};
+use std::net::{TcpListener, TcpStream};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use serde_json::{Value, json};
+
+/// What the stub answers.
+#[derive(Clone, Debug)]
+pub enum Reply {
+    /// 200, an assistant message with one `tool_calls` entry.
+    ToolCall { content: String, name: String, arguments: Value },
+    /// 200, an assistant message with text content only.
+    Text(String),
+    /// 200 with this body as is.
+    Raw(String),
+    /// This status with this body.
+    Status(u16, String),
+    /// 429 with a `Retry-After` of this many seconds.
+    TooMany(u64),
+    /// Waits, then answers.
+    Delay(Duration, Box<Reply>),
+}
+
+/// One request the stub received.
+#[derive(Clone, Debug)]
+pub struct Received {
+    pub body: Value,
+    pub authorization: Option<String>,
+}
+
+type Responder = dyn Fn(usize, &Value) -> Reply + Send + Sync;
+
+pub struct Stub {
+    port: u16,
+    stop: Arc<AtomicBool>,
+    received: Arc<Mutex<Vec<Received>>>,
+    accept: Option<std::thread::JoinHandle<()>>,
+}
+
+/// A chat-completions body with `message` and token counts.
+pub fn completion(message: Value) -> String {
+    json!({
+        "id": "stub",
+        "object": "chat.completion",
+        "choices": [{ "index": 0, "message": message, "finish_reason": "stop" }],
+        "usage": { "prompt_tokens": 11, "completion_tokens": 7, "total_tokens": 18 },
+    })
+    .to_string()
+}
+
+fn render(reply: &Reply) -> (u16, String, Option<u64>) {
+    match reply {
+        Reply::ToolCall { content, name, arguments } => (
+            200,
+            completion(json!({
+                "role": "assistant",
+                "content": content,
+                "tool_calls": [{ "id": "call_0", "type": "function",
+                    "function": { "name": name, "arguments": arguments.to_string() } }],
+            })),
+            None,
+        ),
+        Reply::Text(t) => (200, completion(json!({ "role": "assistant", "content": t })), None),
+        Reply::Raw(b) => (200, b.clone(), None),
+        Reply::Status(s, b) => (*s, b.clone(), None),
+        Reply::TooMany(s) => (429, "{\"error\":\"rate limited\"}".into(), Some(*s)),
+        Reply::Delay(_, r) => render(r),
+    }
+}
+
+fn serve(mut stream: TcpStream, n: usize, responder: &Responder, received: &Mutex<Vec<Received>>) {
+    let mut reader = BufReader::new(stream.try_clone().expect("clone stream"));
+    let mut len = 0usize;
+    let mut auth = None;
+    loop {
+        let mut line = String::new();
+        if reader.read_line(&mut line).unwrap_or(0) == 0 {
+            return;
+        }
+        let l = line.trim_end();
+        if l.is_empty() {
+            break;
+        }
+        if let Some((k, v)) = l.split_once(':') {
+            match k.trim().to_ascii_lowercase().as_str() {
+                "content-length" => len = v.trim().parse().unwrap_or(0),
+                "authorization" => auth = Some(v.trim().to_string()),
+                _ => {}
+            }
+        }
+    }
+    let mut body = vec![0u8; len];
+    if reader.read_exact(&mut body).is_err() {
+        return;
+    }
+    let body: Value = serde_json::from_slice(&body).unwrap_or(Value::Null);
+    let reply = responder(n, &body);
+    received.lock().expect("lock").push(Received { body, authorization: auth });
+    let mut r = &reply;
+    while let Reply::Delay(d, inner) = r {
+        std::thread::sleep(*d);
+        r = inner;
+    }
+    let (status, text, retry_after) = render(r);
+    let extra = retry_after.map(|s| format!("Retry-After: {s}\r\n")).unwrap_or_default();
+    let head = format!(
+        "HTTP/1.1 {status} Stub\r\nContent-Type: application/json\r\nContent-Length: {}\r\n{extra}Connection: close\r\n\r\n",
+        text.len()
+    );
+    // The client may have given up (a timeout): a broken pipe is fine.
+    let _ = stream.write_all(head.as_bytes()).and_then(|_| stream.write_all(text.as_bytes()));
+    let _ = stream.flush();
+}
+
+impl Stub {
+    /// Starts a stub whose `responder(index, body)` picks each reply;
+    /// `index` counts requests in arrival order from 0.
+    pub fn start(responder: impl Fn(usize, &Value) -> Reply + Send + Sync + 'static) -> Stub {
+        let listener = TcpListener::bind("127.0.0.1:0").expect("bind loopback");
+        let port = listener.local_addr().expect("addr").port();
+        let stop = Arc::new(AtomicBool::new(false));
+        let received = Arc::new(Mutex::new(Vec::new()));
+        let responder: Arc<Responder> = Arc::new(responder);
+        let count = Arc::new(AtomicUsize::new(0));
+        let (s, r) = (stop.clone(), received.clone());
+        let accept = std::thread::spawn(move || {
+            for stream in listener.incoming() {
+                if s.load(Ordering::SeqCst) {
+                    break;
+                }
+                let Ok(stream) = stream else { continue };
+                let (responder, r, count) = (responder.clone(), r.clone(), count.clone());
+                std::thread::spawn(move || {
+                    let n = count.fetch_add(1, Ordering::SeqCst);
+                    serve(stream, n, responder.as_ref(), &r)
+                });
+            }
+        });
+        Stub { port, stop, received, accept: Some(accept) }
+    }
+
+    /// The base URL to put in `openai:<base-url>#<model>`.
+    pub fn base_url(&self) -> String {
+        format!("http://127.0.0.1:{}/v1", self.port)
+    }
+
+    /// The requests received so far, in the order they were answered.
+    pub fn received(&self) -> Vec<Received> {
+        self.received.lock().expect("lock").clone()
+    }
+}
+
+impl Drop for Stub {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::SeqCst);
+        // Wake the accept loop.
+        let _ = TcpStream::connect(("127.0.0.1", self.port));
+        if let Some(h) = self.accept.take() {
+            let _ = h.join();
+        }
+    }
+}

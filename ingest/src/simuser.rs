@@ -1,0 +1,49 @@
+//! SimUser (paper Appendix "User Simulation and Semantic Randomization"):
+//! the linguistic realization of each stage's instruction. The default,
+//! `template`, is the built-in one: the task generator already drew a
+//! paraphrase template (`data/scenarios/*.toml`) for every stage, so it makes
+//! no call. A model SimUser (`openai:<base-url>#<model>`) rewrites that text
+//! once per stage of a task, keeping the latent goal and rules; every branch
+//! that reaches the stage reads the same realization (matched conditions
+//! across siblings), the call is a `simuser` model-call event, and the text
+//! the policy read is the stage-start event's `instruction`, which replay uses.
+
+use serde_json::Value;
+
+use crate::error::{Error, Result};
+use crate::openai::{Endpoint, Exchange, OpenAiSimUser};
+
+/// The `--simuser` values this build has.
+pub const SIMUSERS: &[&str] = &["template", "openai:<base-url>#<model>"];
+
+/// What SimUser is given for stage `stage`.
+pub struct SimUserRequest<'a> {
+    pub stage: u32,
+    /// The template realization the task generator drew.
+    pub instruction: &'a str,
+    /// The latent task `z` the instruction must keep (privileged).
+    pub latent: &'a Value,
+    /// The instructions of the earlier stages, as the policy read them.
+    pub earlier: &'a [String],
+}
+
+/// A realization: the new text (`None` keeps the template's) and the call.
+pub struct Realized {
+    pub text: Option<String>,
+    pub exchange: Option<Exchange>,
+}
+
+pub trait SimUser: Send + Sync {
+    /// The model name logged with every call.
+    fn model(&self) -> String;
+    fn realize(&self, req: &SimUserRequest<'_>, seed: u64) -> Realized;
+}
+
+/// Parses a `--simuser` value; `template` is the built-in one (no model).
+pub fn parse_simuser(spec: &str) -> Result<Option<Box<dyn SimUser>>> {
+    match spec {
+        "template" => Ok(None),
+        s if Endpoint::is_spec(s) => Ok(Some(Box::new(OpenAiSimUser::parse(s)?))),
+        other => Err(Error::Usage(format!("unknown simuser {other:?} (known: {})", SIMUSERS.join(", ")))),
+    }
+}

@@ -1,0 +1,524 @@
+//! Real-model plumbing against a scripted OpenAI-compatible server the test
+//! starts on loopback (`magma_ingest::openai_stub`): retries on transport
+//! errors, timeouts, 429 and 5xx but not on 400; tool-call, text
+//! `<tool_call>` and garbage replies; the policy, coach and SimUser through
+//! `magma gen`, with every request accounted for in the log, the API key
+//! nowhere in the lake, replay without the server, and `--concurrency`
+//! leaving the lake's structure (or, for a deterministic policy, its bytes)
+//! unchanged. An opt-in smoke test (`MAGMA_SMOKE_LLM=1`) runs a real small
+//! model served by llama.cpp's server.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::process::Command;
+use std::time::Duration;
+
+use magma_ingest::openai::{Client, Endpoint, Settings, sample_of};
+use magma_ingest::openai_stub::{Reply, Stub, completion};
+use magma_schemas::events::{Event, Role};
+use magma_schemas::{Action, FailureClass};
+use magma_tests::{Run, digests, run_events};
+use serde_json::{Value, json};
+
+const BIN: &str = env!("CARGO_BIN_EXE_magma");
+const KEY: &str = "sk-test-4f9c2e7d1b";
+
+fn scratch(name: &str) -> std::path::PathBuf {
+    magma_tests::scratch("openai", name)
+}
+
+/// Fast settings: short timeout, short backoff.
+fn settings(retries: u32) -> Settings {
+    Settings { timeout: Duration::from_millis(400), retries, backoff_ms: 5, ..Settings::default() }
+}
+
+fn client(stub: &Stub, retries: u32) -> Client {
+    let ep = Endpoint::parse(&format!("openai:{}#stub-model", stub.base_url())).unwrap();
+    Client::with_key(ep, settings(retries), Some(KEY.into()))
+}
+
+fn ok_text(t: &str) -> Reply {
+    Reply::Text(t.into())
+}
+
+/// `check(script, requests, outcome)`: the replies the stub gives in turn,
+/// how many requests the client made, and `ok:<content>` or the error.
+fn check(script: Vec<Reply>, retries: u32, requests: usize, outcome: &str) {
+    let script2 = script.clone();
+    let stub = Stub::start(move |i, _| script2.get(i).cloned().unwrap_or(Reply::Status(599, "script over".into())));
+    let (ex, result) = client(&stub, retries).chat(json!({"model": "stub-model", "messages": []}));
+    let got = match &result {
+        Ok(m) => format!("ok:{}", m.content),
+        Err(e) => e.clone(),
+    };
+    assert_eq!(stub.received().len(), requests, "requests for {script:?}");
+    assert_eq!(ex.request["attempts"].as_array().unwrap().len(), requests);
+    assert!(got.starts_with(outcome), "{got:?} does not start with {outcome:?}");
+    assert_eq!(ex.parse_error.is_some(), result.is_err());
+    for r in stub.received() {
+        assert_eq!(r.authorization.as_deref(), Some(format!("Bearer {KEY}").as_str()));
+    }
+    assert!(!serde_json::to_string(&ex.request).unwrap().contains(KEY));
+}
+
+#[test]
+fn retries_on_5xx_429_and_timeouts_but_not_on_4xx() {
+    check(vec![ok_text("hi")], 3, 1, "ok:hi");
+    check(vec![Reply::Status(500, "boom".into()), Reply::Status(503, "".into()), ok_text("hi")], 3, 3, "ok:hi");
+    check(vec![Reply::TooMany(0), ok_text("hi")], 3, 2, "ok:hi");
+    check(vec![Reply::Status(400, "{\"error\":\"bad\"}".into()), ok_text("hi")], 3, 1, "http status 400");
+    check(vec![Reply::Status(404, "no".into())], 3, 1, "http status 404");
+    // Bounded: 1 + retries attempts, then the last error.
+    check(vec![Reply::Status(500, "a".into()); 5], 2, 3, "http status 500: a (after 3 attempt(s))");
+    // A slow reply times out and is retried.
+    check(vec![Reply::Delay(Duration::from_millis(1500), Box::new(ok_text("late"))), ok_text("hi")], 2, 2, "ok:hi");
+    // A 200 that is not a completion is final: no retry, the body kept whole.
+    check(vec![Reply::Raw("<html>garbage".into())], 3, 1, "response is not JSON");
+    check(vec![Reply::Raw("{\"choices\": []}".into())], 3, 1, "response has no choices[0].message");
+}
+
+#[test]
+fn a_timeout_is_a_transport_error_and_the_body_is_logged_whole() {
+    let stub = Stub::start(|_, _| Reply::Delay(Duration::from_millis(1500), Box::new(Reply::Text("late".into()))));
+    let (ex, result) = client(&stub, 1).chat(json!({}));
+    let e = result.unwrap_err();
+    assert!(e.starts_with("transport: "), "{e}");
+    assert!(e.to_lowercase().contains("timeout") || e.to_lowercase().contains("timed out"), "{e}");
+    assert!(ex.latency_ms >= 800.0, "two attempts of 400 ms: {}", ex.latency_ms);
+    let garbage = "{\"choices\": [{\"message\": {\"content\": 7}}]} trailing";
+    let stub = Stub::start(move |_, _| Reply::Raw(garbage.into()));
+    let (ex, _) = client(&stub, 0).chat(json!({}));
+    assert_eq!(ex.response, garbage);
+}
+
+/// `sample(reply)`: the action a policy reply becomes and its parse error.
+fn sample(reply: Reply) -> (Action, Option<String>) {
+    let stub = Stub::start(move |_, _| reply.clone());
+    let (ex, result) = client(&stub, 0).chat(json!({}));
+    let s = sample_of(ex, result);
+    assert_eq!(s.exchange.as_ref().unwrap().prompt_tokens, s.prompt_tokens);
+    (s.action, s.parse_error)
+}
+
+#[test]
+fn tool_call_text_and_garbage_replies_become_actions_or_format_failures() {
+    let call = Action::call("Taking it.", "take", json!({"name": "cube_red"}));
+    let tc =
+        Reply::ToolCall { content: "Taking it.".into(), name: "take".into(), arguments: json!({"name": "cube_red"}) };
+    assert_eq!(sample(tc), (call.clone(), None));
+    let text = "<think>the red one</think>Taking it.\n<tool_call>\n{\"name\": \"take\", \"arguments\": {\"name\": \"cube_red\"}}\n</tool_call>";
+    assert_eq!(sample(Reply::Text(text.into())), (call, None));
+    assert_eq!(sample(Reply::Text("All done.".into())), (Action::text("All done."), None));
+    let (a, e) = sample(Reply::Text("<tool_call>{\"name\": ".into()));
+    assert!(matches!(a, Action::Malformed { .. }) && e.unwrap().contains("unterminated"));
+    let two = completion(json!({"role": "assistant", "content": "", "tool_calls": [
+        {"id": "a", "type": "function", "function": {"name": "x", "arguments": "{}"}},
+        {"id": "b", "type": "function", "function": {"name": "y", "arguments": "{}"}}]}));
+    let (a, e) = sample(Reply::Raw(two));
+    assert!(matches!(a, Action::Malformed { .. }));
+    assert_eq!(e.unwrap(), "2 tool calls; at most one is allowed");
+    let (a, e) = sample(Reply::Status(400, "bad request".into()));
+    assert_eq!(a, Action::Malformed { raw: String::new() });
+    assert!(e.unwrap().starts_with("http status 400: bad request"));
+}
+
+/// Runs the binary with the stub's settings in the environment.
+fn magma(args: &[&str]) -> Run {
+    let out = Command::new(BIN)
+        .args(args)
+        .env("MAGMA_API_KEY", KEY)
+        .env("MAGMA_OPENAI_TIMEOUT_S", "0.5")
+        .env("MAGMA_OPENAI_RETRIES", "2")
+        .env("MAGMA_OPENAI_BACKOFF_MS", "5")
+        .stdin(std::process::Stdio::null())
+        .output()
+        .unwrap();
+    Run {
+        code: out.status.code().unwrap_or(-1),
+        stdout: String::from_utf8_lossy(&out.stdout).into_owned(),
+        stderr: String::from_utf8_lossy(&out.stderr).into_owned(),
+    }
+}
+
+/// The first tool of a policy request, called with its required arguments
+/// filled by the first entity-looking string of the prompt (or "x").
+fn first_tool_call(body: &Value) -> (String, Value) {
+    let tool = &body["tools"][0]["function"];
+    let mut args = serde_json::Map::new();
+    for r in tool["parameters"]["required"].as_array().into_iter().flatten() {
+        let ty = &tool["parameters"]["properties"][r.as_str().unwrap()]["type"];
+        let v = match ty.as_str() {
+            Some("integer") => json!(1),
+            Some("array") => json!(["x"]),
+            Some("object") => json!({"x": "y"}),
+            _ => json!("x"),
+        };
+        args.insert(r.as_str().unwrap().into(), v);
+    }
+    (tool["name"].as_str().unwrap().to_string(), Value::Object(args))
+}
+
+fn system_text(body: &Value) -> String {
+    body["messages"][0]["content"].as_str().unwrap_or("").to_string()
+}
+
+/// A deterministic mixed script, keyed by a hash of the request itself (so
+/// the same request gets the same reply whatever order requests arrive
+/// in): a 500 or a 429 before the answer, a 400 (final), or an answer that
+/// is a tool call, a text `<tool_call>`, a text reply or garbage.
+fn mixed(body: &Value, seen: &std::sync::Mutex<BTreeMap<String, u32>>) -> Reply {
+    let key = body.to_string();
+    let h = key.bytes().fold(7u64, |a, b| a.wrapping_mul(31).wrapping_add(b as u64));
+    let tries = {
+        let mut m = seen.lock().unwrap();
+        let n = m.entry(key).or_insert(0);
+        *n += 1;
+        *n
+    };
+    if tries == 1 && h % 6 == 0 {
+        return Reply::Status(500, "overloaded".into());
+    }
+    if tries == 1 && h % 6 == 1 {
+        return Reply::TooMany(0);
+    }
+    if h % 6 == 2 {
+        return Reply::Status(400, "context too long".into());
+    }
+    let (name, arguments) = first_tool_call(body);
+    match (h / 6) % 4 {
+        0 => Reply::ToolCall { content: String::new(), name, arguments },
+        1 => Reply::Text(format!("<tool_call>{}</tool_call>", json!({"name": name, "arguments": arguments}))),
+        2 => Reply::Text("Done.".into()),
+        _ => Reply::Text("<tool_call>{garbage".into()),
+    }
+}
+
+fn policy_calls(events: &[Event]) -> Vec<&magma_schemas::events::ModelCall> {
+    events
+        .iter()
+        .filter_map(|e| match e {
+            Event::ModelCall(m) if m.role == Role::Policy => Some(m),
+            _ => None,
+        })
+        .collect()
+}
+
+fn no_file_contains(dir: &Path, needle: &str) {
+    for (rel, _) in digests(dir) {
+        let bytes = std::fs::read(dir.join(&rel)).unwrap();
+        assert!(!bytes.windows(needle.len()).any(|w| w == needle.as_bytes()), "{rel} contains the API key");
+    }
+}
+
+#[test]
+fn gen_with_a_served_policy_logs_every_request_and_never_the_key() {
+    let seen = std::sync::Mutex::new(BTreeMap::new());
+    let stub = Stub::start(move |_, body| mixed(body, &seen));
+    let lake = scratch("policy");
+    let spec = format!("openai:{}#stub-model", stub.base_url());
+    let l = lake.to_str().unwrap();
+    let r = magma(&["gen", "--lake", l, "--run", "p", "--collector", "rollout", "--tasks", "21", "--policy", &spec]);
+    assert_eq!(r.code, 0, "{r:?}");
+    let events = run_events(&lake, "p");
+    let calls = policy_calls(&events);
+    assert!(calls.len() >= 7, "{} calls", calls.len());
+    // Nothing lost: every request the server saw is an attempt of a logged call.
+    let attempts: usize = calls.iter().map(|c| c.request["attempts"].as_array().unwrap().len()).sum();
+    assert_eq!(attempts, stub.received().len());
+    let mut classes = BTreeMap::new();
+    let by_call: BTreeMap<u64, &magma_schemas::events::Transition> = events
+        .iter()
+        .filter_map(|e| match e {
+            Event::Transition(t) => t.model_call.map(|c| (c, t)),
+            _ => None,
+        })
+        .collect();
+    for c in &calls {
+        assert_eq!(c.model, spec);
+        assert!(c.latency_ms > 0.0);
+        assert_eq!(c.request["body"]["model"], "stub-model");
+        assert!(c.request["body"]["tools"].as_array().is_some_and(|t| !t.is_empty()));
+        let t = by_call[&c.call];
+        let statuses: Vec<Value> =
+            c.request["attempts"].as_array().unwrap().iter().map(|a| a["status"].clone()).collect();
+        if c.parse_error.is_some() {
+            // A failed call or unparseable answer: a format failure, logged whole.
+            assert_eq!(t.failure_class, Some(FailureClass::FormatFailure), "{c:?}");
+            assert!(matches!(t.action, Action::Malformed { .. }));
+            if statuses.last() == Some(&json!(200)) {
+                assert_eq!(c.response, stub_body_of(c));
+            }
+        } else {
+            assert_eq!(c.prompt_tokens, Some(11));
+            assert_ne!(t.failure_class, Some(FailureClass::FormatFailure));
+        }
+        if statuses.first() == Some(&json!(400)) {
+            assert_eq!(statuses.len(), 1, "a 400 is not retried");
+        }
+        if statuses.first() == Some(&json!(500)) || statuses.first() == Some(&json!(429)) {
+            assert_eq!(statuses.len(), 2, "retried once, then answered: {statuses:?}");
+        }
+        *classes.entry(format!("{:?}", statuses)).or_insert(0) += 1;
+    }
+    assert!(classes.len() >= 3, "the script exercised several paths: {classes:?}");
+    assert!(calls.iter().any(|c| c.parse_error.as_deref().is_some_and(|e| e.contains("http status 400"))));
+    assert!(calls.iter().any(|c| c.parse_error.as_deref().is_some_and(|e| e.contains("unterminated"))));
+    no_file_contains(&lake, KEY);
+    // Replay folds the logged actions: the server is gone.
+    drop(stub);
+    let r = magma(&["replay", "verify", "--lake", l, "--run", "p"]);
+    assert_eq!(r.code, 0, "{r:?}");
+    let r = magma(&["lake", "check", "--lake", l]);
+    assert_eq!(r.code, 0, "{r:?}");
+}
+
+/// The whole 200 body the stub sent for call `c` (its last attempt's).
+fn stub_body_of(c: &magma_schemas::events::ModelCall) -> String {
+    c.request["attempts"].as_array().unwrap().last().unwrap()["body"].as_str().unwrap().to_string()
+}
+
+/// What a structure comparison keeps of an event: everything but wall-clock
+/// latencies.
+fn structure(events: &[Event]) -> Vec<Value> {
+    events
+        .iter()
+        .map(|e| {
+            let mut v = serde_json::to_value(e).unwrap();
+            if let Event::ModelCall(_) = e {
+                v["latency_ms"] = json!(0);
+                for a in v["request"]["attempts"].as_array_mut().into_iter().flatten() {
+                    a["latency_ms"] = json!(0);
+                }
+            }
+            v
+        })
+        .collect()
+}
+
+#[test]
+fn concurrency_changes_neither_ids_nor_order() {
+    // Deterministic policy: byte-identical lakes.
+    let (a, b) = (scratch("conc-a"), scratch("conc-b"));
+    for (lake, c) in [(&a, "1"), (&b, "5")] {
+        let l = lake.to_str().unwrap();
+        let r = magma(&[
+            "gen",
+            "--lake",
+            l,
+            "--run",
+            "c",
+            "--collector",
+            "magma-gen",
+            "--tasks",
+            "12",
+            "--branching",
+            "2",
+            "--seed",
+            "3",
+            "--concurrency",
+            c,
+        ]);
+        assert_eq!(r.code, 0, "{r:?}");
+    }
+    assert_eq!(digests(&a), digests(&b));
+    // A served policy answering by request content, with replies slower
+    // for some requests so they arrive out of order: same structure.
+    let stub = Stub::start(|_, body| {
+        let turns = body["messages"].as_array().map_or(0, Vec::len) as u64;
+        let (name, arguments) = first_tool_call(body);
+        let reply = if turns.is_multiple_of(3) {
+            Reply::Text("Done.".into())
+        } else {
+            Reply::ToolCall { content: String::new(), name, arguments }
+        };
+        Reply::Delay(Duration::from_millis(5 * (turns % 4)), Box::new(reply))
+    });
+    let spec = format!("openai:{}#stub-model", stub.base_url());
+    let (c, d) = (scratch("conc-c"), scratch("conc-d"));
+    for (lake, n) in [(&c, "1"), (&d, "6")] {
+        let l = lake.to_str().unwrap();
+        let r = magma(&[
+            "gen",
+            "--lake",
+            l,
+            "--run",
+            "s",
+            "--collector",
+            "rollout",
+            "--tasks",
+            "10",
+            "--policy",
+            &spec,
+            "--concurrency",
+            n,
+        ]);
+        assert_eq!(r.code, 0, "{r:?}");
+    }
+    assert_eq!(structure(&run_events(&c, "s")), structure(&run_events(&d, "s")));
+}
+
+#[test]
+fn served_coach_and_simuser_in_a_magma_gen_tree() {
+    let stub = Stub::start(|i, body| {
+        let system = system_text(body);
+        if body.get("tools").is_some() {
+            // The policy: always the first tool, often failing the stage.
+            let (name, arguments) = first_tool_call(body);
+            return Reply::ToolCall { content: String::new(), name, arguments };
+        }
+        if system.contains("earliest decision") {
+            return if i % 5 == 0 {
+                Reply::Text("I think it was step banana".into())
+            } else {
+                Reply::Text("{\"step\": 0, \"diagnosis\": \"The first call was wrong.\"}".into())
+            };
+        }
+        if system.contains("Propose what the controller should have done") {
+            return if i % 4 == 0 {
+                Reply::Text("{\"correction\": {\"text\": \"\", \"tool_call\": {\"name\": \"no_such_tool\"}}}".into())
+            } else {
+                Reply::Text(
+                    "{\"correction\": {\"text\": \"Sorry, I cannot.\", \"tool_call\": null}, \"recovery\": null}"
+                        .into(),
+                )
+            };
+        }
+        assert!(system.contains("You play the user"), "unexpected request {body}");
+        Reply::Text("\"Could you please handle this for me?\"".into())
+    });
+    let spec = format!("openai:{}#stub-model", stub.base_url());
+    let lake = scratch("coach");
+    let l = lake.to_str().unwrap();
+    let r = magma(&[
+        "gen",
+        "--lake",
+        l,
+        "--run",
+        "g",
+        "--collector",
+        "magma-gen",
+        "--tasks",
+        "4",
+        "--branching",
+        "2",
+        "--policy",
+        &spec,
+        "--coach",
+        &spec,
+        "--simuser",
+        &spec,
+        "--concurrency",
+        "2",
+    ]);
+    assert_eq!(r.code, 0, "{r:?}");
+    let events = run_events(&lake, "g");
+    let mut roles: BTreeMap<&str, usize> = BTreeMap::new();
+    for e in &events {
+        if let Event::ModelCall(m) = e {
+            assert_eq!(m.model, spec);
+            *roles.entry(m.role.name()).or_insert(0) += 1;
+        }
+    }
+    assert!(roles["coach_diagnosis"] > 0 && roles["coach_correction"] == roles["coach_diagnosis"], "{roles:?}");
+    assert!(roles["simuser"] >= 4, "{roles:?}");
+    let attempts: usize = events
+        .iter()
+        .filter_map(|e| match e {
+            Event::ModelCall(m) => Some(m.request["attempts"].as_array().unwrap().len()),
+            _ => None,
+        })
+        .sum();
+    assert_eq!(attempts, stub.received().len(), "every request is a logged attempt");
+    // SimUser's realization is what the stage starts with and what the policy read.
+    let realized = "Could you please handle this for me?";
+    for e in &events {
+        if let Event::StageStarted(s) = e {
+            assert_eq!(s.instruction, realized);
+        }
+    }
+    let first_policy = policy_calls(&events)[0];
+    assert!(first_policy.request["body"]["messages"][1]["content"].as_str().unwrap().starts_with(realized));
+    // Unusable coach answers are logged and skipped, never a crash.
+    let diag_fallbacks = events
+        .iter()
+        .any(|e| matches!(e, Event::ModelCall(m) if m.role == Role::CoachDiagnosis && m.parse_error.is_some()));
+    let skipped = events.iter().any(|e| {
+        matches!(e, Event::ModelCall(m) if m.role == Role::CoachCorrection
+        && m.parse_error.as_deref().is_some_and(|p| p.contains("not in the tool schema")))
+    });
+    assert!(diag_fallbacks && skipped);
+    let interventions: Vec<_> =
+        events.iter().filter_map(|e| if let Event::Intervention(i) = e { Some(i) } else { None }).collect();
+    assert!(interventions.iter().any(|i| i.candidates.is_empty()));
+    assert!(interventions.iter().any(|i| !i.candidates.is_empty()));
+    no_file_contains(&lake, KEY);
+    drop(stub);
+    let r = magma(&["replay", "verify", "--lake", l, "--run", "g"]);
+    assert_eq!(r.code, 0, "{r:?}");
+    // Replay shows the history with the realized instruction.
+    let node = events
+        .iter()
+        .find_map(|e| if let Event::Node(n) = e { (n.depth == 2).then_some(n.node) } else { None })
+        .unwrap();
+    let r = magma(&["replay", "state", "--lake", l, "--run", "g", "--node", &node.to_string(), "--json"]);
+    assert_eq!(r.code, 0, "{r:?}");
+    let v: Value = serde_json::from_str(&r.stdout).unwrap();
+    assert!(v["history"][1]["content"].as_str().unwrap().starts_with(realized), "{}", v["history"][1]);
+}
+
+#[test]
+fn bad_specs_are_one_line_errors() {
+    let lake = scratch("bad");
+    let l = lake.to_str().unwrap();
+    for (flag, value, needle) in [
+        ("--policy", "openai:https://api.example/v1#m", "plain http only"),
+        ("--policy", "openai:http://127.0.0.1:1/v1", "no #<model>"),
+        ("--coach", "openai:nope#m", "must start with http://"),
+        ("--simuser", "chatty", "unknown simuser"),
+    ] {
+        let mut args = vec!["gen", "--lake", l, "--run", "x", "--collector", "magma-gen", "--tasks", "1"];
+        args.extend([flag, value]);
+        magma_tests::assert_one_line_error(&magma(&args), needle);
+    }
+    let r = magma(&["gen", "--lake", l, "--run", "y", "--collector", "rollout", "--tasks", "1", "--concurrency", "0"]);
+    magma_tests::assert_one_line_error(&r, "--concurrency must be");
+}
+
+/// Opt-in: `MAGMA_SMOKE_LLM=1 MAGMA_SMOKE_URL=http://127.0.0.1:8000/v1` with
+/// a llama.cpp server running SmolLM2-135M-Instruct (see README). A model
+/// that small picks wrong names and arguments; the test proves the path
+/// works end to end against a real server and that its failures are in the
+/// log as such.
+#[test]
+fn smoke_with_a_real_small_model() {
+    if std::env::var("MAGMA_SMOKE_LLM").as_deref() != Ok("1") {
+        eprintln!("skipped: set MAGMA_SMOKE_LLM=1 and MAGMA_SMOKE_URL to run against a real server");
+        return;
+    }
+    let url = std::env::var("MAGMA_SMOKE_URL").unwrap_or_else(|_| "http://127.0.0.1:8000/v1".into());
+    let model = std::env::var("MAGMA_SMOKE_MODEL").unwrap_or_else(|_| "smollm2".into());
+    let spec = format!("openai:{url}#{model}");
+    let lake = scratch("smoke");
+    let l = lake.to_str().unwrap();
+    let out = Command::new(BIN)
+        .args(["gen", "--lake", l, "--run", "smoke", "--collector", "rollout", "--tasks", "2", "--policy", &spec])
+        .env("MAGMA_OPENAI_TIMEOUT_S", "120")
+        .env("MAGMA_OPENAI_MAX_TOKENS", "128")
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let events = run_events(&lake, "smoke");
+    let calls = policy_calls(&events);
+    assert!(!calls.is_empty());
+    for c in &calls {
+        assert!(c.latency_ms > 0.0);
+        assert!(c.request["attempts"].as_array().unwrap().iter().any(|a| a["status"] == 200), "{c:?}");
+    }
+    let r = magma(&["replay", "verify", "--lake", l, "--run", "smoke"]);
+    assert_eq!(r.code, 0, "{r:?}");
+    eprintln!(
+        "smoke: {} policy calls, {} unusable",
+        calls.len(),
+        calls.iter().filter(|c| c.parse_error.is_some()).count()
+    );
+}

@@ -251,7 +251,9 @@ pub fn run_collection(
     // `--concurrency` tasks in flight: enough batch workers, each running up
     // to a batch's tasks on their own threads; the gate bounds the total.
     let per_batch = cfg.concurrency.min(BATCH_TASKS);
-    let workers = jobs.max(cfg.concurrency.div_ceil(BATCH_TASKS));
+    // Twice the batches the gate can keep busy, so the next batch's tasks
+    // take the permits a batch's stragglers free.
+    let workers = if cfg.concurrency > 1 { jobs.max(2 * cfg.concurrency.div_ceil(BATCH_TASKS)) } else { jobs };
     let gate = Gate::new(jobs.max(cfg.concurrency));
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(workers)

@@ -77,6 +77,7 @@ fn render(reply: &Reply) -> (u16, String, Option<u64>) {
 }
 
 fn serve(mut stream: TcpStream, n: usize, responder: &Responder, received: &Mutex<Vec<Received>>) {
+    let _ = stream.set_nodelay(true);
     let mut reader = BufReader::new(stream.try_clone().expect("clone stream"));
     let mut len = 0usize;
     let mut auth = None;
@@ -115,8 +116,9 @@ fn serve(mut stream: TcpStream, n: usize, responder: &Responder, received: &Mute
         "HTTP/1.1 {status} Stub\r\nContent-Type: application/json\r\nContent-Length: {}\r\n{extra}Connection: close\r\n\r\n",
         text.len()
     );
-    // The client may have given up (a timeout): a broken pipe is fine.
-    let _ = stream.write_all(head.as_bytes()).and_then(|_| stream.write_all(text.as_bytes()));
+    // One write, so no small-segment stall; the client may have given up (a
+    // timeout): a broken pipe is fine.
+    let _ = stream.write_all(format!("{head}{text}").as_bytes());
     let _ = stream.flush();
 }
 

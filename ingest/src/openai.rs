@@ -43,6 +43,10 @@ pub const RETRIES_ENV: &str = "MAGMA_OPENAI_RETRIES";
 pub const BACKOFF_ENV: &str = "MAGMA_OPENAI_BACKOFF_MS";
 pub const TEMPERATURE_ENV: &str = "MAGMA_OPENAI_TEMPERATURE";
 pub const MAX_TOKENS_ENV: &str = "MAGMA_OPENAI_MAX_TOKENS";
+/// `0`: send no `tools` and render the history as plain text (tool calls as
+/// `<tool_call>` text, tool feedback as user turns), for servers without
+/// tool calling; the system prompt lists the tools either way.
+pub const TOOLS_ENV: &str = "MAGMA_OPENAI_TOOLS";
 
 pub const TIMEOUT_S_DEFAULT: f64 = 120.0;
 pub const RETRIES_DEFAULT: u32 = 4;
@@ -103,6 +107,8 @@ pub struct Settings {
     pub backoff_ms: u64,
     pub temperature: f64,
     pub max_tokens: u32,
+    /// Whether policy requests carry `tools` (the chat-completions tool API).
+    pub tools: bool,
 }
 
 impl Default for Settings {
@@ -113,6 +119,7 @@ impl Default for Settings {
             backoff_ms: BACKOFF_MS_DEFAULT,
             temperature: TEMPERATURE_DEFAULT,
             max_tokens: MAX_TOKENS_DEFAULT,
+            tools: true,
         }
     }
 }
@@ -143,6 +150,11 @@ impl Settings {
             backoff_ms: env_num::<u64>(BACKOFF_ENV)?.unwrap_or(d.backoff_ms).min(BACKOFF_MS_MAX),
             temperature: env_num(TEMPERATURE_ENV)?.unwrap_or(d.temperature),
             max_tokens: env_num(MAX_TOKENS_ENV)?.unwrap_or(d.max_tokens),
+            tools: match std::env::var(TOOLS_ENV).as_deref().map(str::trim) {
+                Err(_) | Ok("") | Ok("1") => true,
+                Ok("0") => false,
+                Ok(v) => return Err(Error::Usage(format!("{TOOLS_ENV}={v:?}: expected 0 or 1"))),
+            },
         })
     }
 
@@ -154,6 +166,7 @@ impl Settings {
             "backoff_ms": self.backoff_ms,
             "temperature": self.temperature,
             "max_tokens": self.max_tokens,
+            "tools": self.tools,
         })
     }
 
@@ -425,10 +438,13 @@ impl OpenAiPolicy {
             Some(m) if m.role == "system" => &req.messages[1..],
             _ => req.messages,
         };
-        messages.extend(rest.iter().map(|m| json!(m)));
+        let tools = self.client.settings.tools;
+        messages.extend(rest.iter().map(|m| if tools { json!(m) } else { json!(as_text(m)) }));
         let mut body = self.client.body(messages, seed);
-        body["tools"] = json!(schemas);
-        body["tool_choice"] = json!("auto");
+        if tools {
+            body["tools"] = json!(schemas);
+            body["tool_choice"] = json!("auto");
+        }
         body
     }
 }
@@ -445,6 +461,31 @@ impl Policy for OpenAiPolicy {
                 sample_of(ex, result)
             })
             .collect()
+    }
+}
+
+/// A history message without the tool API: an assistant tool call as its
+/// `<tool_call>` text, tool feedback as a user turn.
+fn as_text(m: &ChatMessage) -> ChatMessage {
+    match m.role.as_str() {
+        "assistant" if !m.tool_calls.is_empty() => {
+            let calls: Vec<String> = m
+                .tool_calls
+                .iter()
+                .map(|c| {
+                    let args: Value = serde_json::from_str(&c.function.arguments).unwrap_or(Value::Null);
+                    format!(
+                        "<tool_call>\n{}\n</tool_call>",
+                        canonical_json(&json!({"name": c.function.name, "arguments": args}))
+                    )
+                })
+                .collect();
+            let text =
+                if m.content.is_empty() { calls.join("\n") } else { format!("{}\n{}", m.content, calls.join("\n")) };
+            ChatMessage::new("assistant", text)
+        }
+        "tool" => ChatMessage::new("user", format!("Tool feedback: {}", m.content)),
+        _ => m.clone(),
     }
 }
 

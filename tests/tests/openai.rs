@@ -124,8 +124,13 @@ fn tool_call_text_and_garbage_replies_become_actions_or_format_failures() {
 
 /// Runs the binary with the stub's settings in the environment.
 fn magma(args: &[&str]) -> Run {
+    magma_env(args, &[])
+}
+
+fn magma_env(args: &[&str], env: &[(&str, &str)]) -> Run {
     let out = Command::new(BIN)
         .args(args)
+        .envs(env.iter().copied())
         .env("MAGMA_API_KEY", KEY)
         .env("MAGMA_OPENAI_TIMEOUT_S", "0.5")
         .env("MAGMA_OPENAI_RETRIES", "2")
@@ -359,22 +364,25 @@ fn concurrency_changes_neither_ids_nor_order() {
 
 #[test]
 fn served_coach_and_simuser_in_a_magma_gen_tree() {
-    let stub = Stub::start(|i, body| {
+    // Keyed by the request's content, not arrival order: the same tree
+    // whatever the scheduling.
+    let stub = Stub::start(|_, body| {
         let system = system_text(body);
+        let i = body.to_string().bytes().fold(7u64, |a, b| a.wrapping_mul(31).wrapping_add(b as u64));
         if body.get("tools").is_some() {
             // The policy: always the first tool, often failing the stage.
             let (name, arguments) = first_tool_call(body);
             return Reply::ToolCall { content: String::new(), name, arguments };
         }
         if system.contains("earliest decision") {
-            return if i % 5 == 0 {
+            return if i % 3 == 0 {
                 Reply::Text("I think it was step banana".into())
             } else {
                 Reply::Text("{\"step\": 0, \"diagnosis\": \"The first call was wrong.\"}".into())
             };
         }
         if system.contains("Propose what the controller should have done") {
-            return if i % 4 == 0 {
+            return if i % 3 == 0 {
                 Reply::Text("{\"correction\": {\"text\": \"\", \"tool_call\": {\"name\": \"no_such_tool\"}}}".into())
             } else {
                 Reply::Text(
@@ -464,6 +472,36 @@ fn served_coach_and_simuser_in_a_magma_gen_tree() {
     assert_eq!(r.code, 0, "{r:?}");
     let v: Value = serde_json::from_str(&r.stdout).unwrap();
     assert!(v["history"][1]["content"].as_str().unwrap().starts_with(realized), "{}", v["history"][1]);
+}
+
+#[test]
+fn without_the_tool_api_the_history_is_plain_text() {
+    let stub = Stub::start(|_, body| {
+        if body.get("tools").is_some() {
+            return Reply::Status(400, "this server has no tool calling".into());
+        }
+        for m in body["messages"].as_array().unwrap() {
+            if m["role"] == "tool" || m.get("tool_calls").is_some() {
+                return Reply::Status(400, "tool messages without tools".into());
+            }
+        }
+        let (name, arguments) = first_tool_call(&json!({"tools": [{"function": {"name": "take", "parameters": {}}}]}));
+        let call = json!({"name": name, "arguments": arguments});
+        Reply::Text(format!("Trying.\n<tool_call>{call}</tool_call>"))
+    });
+    let spec = format!("openai:{}#stub-model", stub.base_url());
+    let lake = scratch("text");
+    let l = lake.to_str().unwrap();
+    let args = ["gen", "--lake", l, "--run", "t", "--collector", "rollout", "--tasks", "3", "--policy", &spec];
+    let r = magma_env(&args, &[("MAGMA_OPENAI_TOOLS", "0")]);
+    assert_eq!(r.code, 0, "{r:?}");
+    let events = run_events(&lake, "t");
+    let calls = policy_calls(&events);
+    assert!(calls.len() >= 3);
+    for c in calls {
+        assert_eq!(c.parse_error, None, "{c:?}");
+        assert_eq!(c.parsed.as_ref().unwrap()["call"]["name"], "take");
+    }
 }
 
 #[test]

@@ -454,13 +454,20 @@ impl Policy for OpenAiPolicy {
         self.client.endpoint.name()
     }
 
+    /// The `n` samples are `n` requests sent at once (each with its own
+    /// seed), returned in sample order.
     fn sample(&self, req: &PolicyRequest<'_>, n: usize, seed: u64) -> Vec<Sample> {
-        (0..n)
-            .map(|i| {
-                let (ex, result) = self.client.chat(self.request(req, derive_seed(seed, "sample", i as u64)));
-                sample_of(ex, result)
-            })
-            .collect()
+        let one = |i: usize| {
+            let (ex, result) = self.client.chat(self.request(req, derive_seed(seed, "sample", i as u64)));
+            sample_of(ex, result)
+        };
+        if n <= 1 {
+            return (0..n).map(one).collect();
+        }
+        std::thread::scope(|s| {
+            let handles: Vec<_> = (0..n).map(|i| s.spawn(move || one(i))).collect();
+            handles.into_iter().map(|h| h.join().expect("a sampling thread panicked")).collect()
+        })
     }
 }
 

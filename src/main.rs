@@ -71,7 +71,7 @@ enum Command {
         /// B: policy samples per expanded state (magma-gen, no-coach; expert when > 1).
         #[arg(long, default_value_t = 1)]
         branching: u32,
-        /// The coach: oracle or none (default: oracle for magma-gen, none otherwise).
+        /// The coach: oracle, none or openai:<base-url>#<model> (default: oracle for magma-gen, none otherwise).
         #[arg(long)]
         coach: Option<String>,
         /// A plan file (TOML task blocks).
@@ -82,6 +82,7 @@ enum Command {
         tasks: Option<u32>,
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// noisy-oracle:small, noisy-oracle:large or openai:<base-url>#<model>.
         #[arg(long, default_value = "noisy-oracle:small")]
         policy: String,
         /// Worker threads; never changes the lake's bytes.

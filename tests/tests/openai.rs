@@ -550,8 +550,15 @@ fn smoke_with_a_real_small_model() {
     assert!(!calls.is_empty());
     for c in &calls {
         assert!(c.latency_ms > 0.0);
-        assert!(c.request["attempts"].as_array().unwrap().iter().any(|a| a["status"] == 200), "{c:?}");
+        let attempts = c.request["attempts"].as_array().unwrap();
+        assert!(!attempts.is_empty());
+        // A reply that was not a 2xx (a 400 for a context overflow, say) is
+        // a logged failure, never retried past the first status that is
+        // not 429/5xx.
+        let ok = attempts.last().unwrap()["status"] == 200;
+        assert!(ok || c.parse_error.is_some(), "{c:?}");
     }
+    assert!(calls.iter().any(|c| c.parse_error.is_none()), "the real server answered at least once with an action");
     let r = magma(&["replay", "verify", "--lake", l, "--run", "smoke"]);
     assert_eq!(r.code, 0, "{r:?}");
     eprintln!(

@@ -77,13 +77,15 @@ fn detectable(outcome: &StepOutcome) -> bool {
 
 /// Replaces the last step of `steps` (the one whose error became visible)
 /// by the coach's correction from its parent; logs the call and the
-/// intervention. Returns the replacement's child and outcome.
+/// intervention. Returns the replacement's child and outcome, or `None`
+/// when the coach proposed no usable correction (a served coach's answer
+/// outside the tool schema is skipped; its call is logged all the same).
 fn replace(
     tr: &mut TaskRun<'_, '_>,
     coach: &dyn Coach,
     steps: &[Step],
     report: &mut CleanerReport,
-) -> Result<(NodeRef, Action, StepOutcome)> {
+) -> Result<Option<(NodeRef, Action, StepOutcome)>> {
     let l = steps.len() - 1;
     let bad = &steps[l];
     let class = bad.outcome.error;
@@ -112,13 +114,11 @@ fn replace(
     let seed = derive_seed(tr.run_seed, "coach", bad.child.id);
     let model = coach.model();
     let request = correction_request(&model, &stage, &diagnosis);
-    let proposal = coach
-        .propose(&stage, &diagnosis, seed)
-        .into_iter()
-        .find(|p| p.kind == CandidateKind::Correction)
-        .expect("the coach always proposes a correction");
-    let answer = json!({ "candidates": [&proposal] });
-    let call = log_call(tr, bad.parent.id, Role::CoachCorrection, &model, request, answer)?;
+    let (proposals, exchange) = coach.propose_logged(&stage, &diagnosis, seed);
+    let proposal = proposals.into_iter().find(|p| p.kind == CandidateKind::Correction);
+    let answer = json!({ "candidates": proposal.iter().collect::<Vec<_>>() });
+    let call = log_call(tr, bad.parent.id, Role::CoachCorrection, &model, request, answer, exchange)?;
+    let Some(proposal) = proposal else { return Ok(None) };
     let (child, outcome) =
         tr.step(&bad.parent, &proposal_raw(&proposal), &proposal.action, Origin::Replacement, Some(call))?;
     let id = tr.rec.next_intervention();
@@ -140,7 +140,7 @@ fn replace(
         model_calls: vec![call],
     }))?;
     report.replacements += 1;
-    Ok((child, proposal.action, outcome))
+    Ok(Some((child, proposal.action, outcome)))
 }
 
 /// One `cleaner` attempt of a stage from `start`; emits its rollout.
@@ -167,9 +167,10 @@ fn cleaner_attempt(
         steps.push(Step { parent: cur.clone(), action: sample.action, outcome, child });
         if !replaced && detectable(&steps[steps.len() - 1].outcome) {
             replaced = true;
-            let (child, action, outcome) = replace(tr, coach, &steps, report)?;
-            let bad = steps.pop().expect("the replaced step");
-            steps.push(Step { parent: bad.parent, action, outcome, child });
+            if let Some((child, action, outcome)) = replace(tr, coach, &steps, report)? {
+                let bad = steps.pop().expect("the replaced step");
+                steps.push(Step { parent: bad.parent, action, outcome, child });
+            }
         }
         let last = steps.last().expect("a step");
         if let Some(v) = last.outcome.closed.clone() {

@@ -25,4 +25,4 @@ pub use interface::{CanonCall, Interface};
 pub use perturb::{PerturbFamily, Perturbation};
 pub use rng::Rng;
 pub use scenario::{GenOptions, RuleSlip, Scenario};
-pub use world::{ScenarioInfo, TaskSpec, World, replay, scenario_info};
+pub use world::{Checkpoint, ScenarioInfo, TaskSpec, World, replay, replay_from, scenario_info, stage_checkpoints};

@@ -422,3 +422,70 @@ pub fn replay(spec: Arc<TaskSpec>, actions: &[Action]) -> World {
     }
     w
 }
+
+/// A snapshot of a world at a stage start, with the number of actions folded
+/// from the root to reach it. Replay to a node below it restores the
+/// snapshot and folds only the actions since the stage began, instead of the
+/// whole path from the root: the stage's perturbations were drawn at its
+/// start and are part of the snapshot, so the fold is exact.
+#[derive(Clone, Debug)]
+pub struct Checkpoint {
+    world: World,
+    depth: usize,
+}
+
+impl Checkpoint {
+    /// Actions from the root to the checkpoint.
+    pub fn depth(&self) -> usize {
+        self.depth
+    }
+
+    pub fn stage(&self) -> u32 {
+        self.world.stage()
+    }
+
+    /// The world at the checkpoint.
+    pub fn restore(&self) -> World {
+        self.world.clone()
+    }
+
+    /// The state reached by folding `since`, the actions after the checkpoint.
+    pub fn replay(&self, since: &[Action]) -> World {
+        let mut w = self.restore();
+        for a in since {
+            w.step(a);
+        }
+        w
+    }
+}
+
+impl World {
+    /// A checkpoint of this state, reached by `depth` actions from the root;
+    /// `None` unless it is the start of a stage.
+    pub fn checkpoint(&self, depth: usize) -> Option<Checkpoint> {
+        (!self.done() && self.stage_steps() == 0).then(|| Checkpoint { world: self.clone(), depth })
+    }
+}
+
+/// The checkpoints along a path: the root and every stage start reached by
+/// folding `actions`, in order of depth.
+pub fn stage_checkpoints(spec: Arc<TaskSpec>, actions: &[Action]) -> Vec<Checkpoint> {
+    let mut w = World::new(spec);
+    let mut out: Vec<Checkpoint> = w.checkpoint(0).into_iter().collect();
+    for (i, a) in actions.iter().enumerate() {
+        if w.done() {
+            break;
+        }
+        w.step(a);
+        out.extend(w.checkpoint(i + 1));
+    }
+    out
+}
+
+/// `replay(spec, actions)` from the deepest of `checkpoints` at or above the
+/// node `actions` reach. The checkpoints must lie on that path (as
+/// `stage_checkpoints` of any longer path through it gives them).
+pub fn replay_from(checkpoints: &[Checkpoint], actions: &[Action]) -> World {
+    let c = checkpoints.iter().rev().find(|c| c.depth <= actions.len()).expect("the root is a checkpoint");
+    c.replay(&actions[c.depth..])
+}

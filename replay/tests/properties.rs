@@ -1,13 +1,13 @@
 //! Determinism properties over many seeds of every scenario: live and replay
 //! agree hash for hash, a snapshot restored and continued equals the straight
-//! run, two runs are byte-equal, and interface randomization never changes
+//! run, replay from a stage checkpoint equals replay from the root, two runs are byte-equal, and interface randomization never changes
 //! the latent task. Action scripts mix the expert with seeded mistakes so the
 //! error paths are exercised too. A failure prints its scenario and seed.
 
 use std::sync::Arc;
 
 use magma_replay::testing::generated;
-use magma_replay::{Rng, TaskSpec, World, replay};
+use magma_replay::{Rng, TaskSpec, World, replay, replay_from, stage_checkpoints};
 use magma_schemas::{Action, ParamType, ScenarioId, ToolCall};
 use serde_json::{Map, Value, json};
 
@@ -102,6 +102,25 @@ fn snapshot_restore_equals_straight_run() {
             }
             assert_eq!(restored.hash(), straight.hash(), "{id} seed {seed} snapshot at {k}");
             assert_eq!(restored.canonical_bytes(), straight.canonical_bytes(), "{id} seed {seed}");
+        }
+    }
+}
+
+#[test]
+fn replay_from_a_stage_checkpoint_equals_replay_from_the_root() {
+    for id in ScenarioId::ALL {
+        for seed in seeds(id) {
+            let spec = generated(id, seed, None, 20);
+            let (_, actions, hashes) = noisy_run(spec.clone(), seed);
+            let cps = stage_checkpoints(spec.clone(), &actions);
+            assert_eq!(cps[0].depth(), 0, "{id} seed {seed}: the root is a checkpoint");
+            let stages: Vec<u32> = cps.iter().map(|c| c.stage()).collect();
+            assert!(stages.windows(2).all(|w| w[0] < w[1]), "{id} seed {seed}: one checkpoint per stage {stages:?}");
+            for i in 0..actions.len() {
+                let w = replay_from(&cps, &actions[..=i]);
+                assert_eq!(w.hash(), hashes[i], "{id} seed {seed}: replay from a checkpoint to depth {}", i + 1);
+            }
+            assert_eq!(replay_from(&cps, &[]).hash(), World::new(spec.clone()).hash(), "{id} seed {seed}");
         }
     }
 }

@@ -37,17 +37,43 @@ fn canonical_object(m: &Map<String, Value>) -> Vec<(String, String)> {
 
 /// JSON with object keys sorted at every level: one text per value.
 pub fn canonical_json(v: &Value) -> String {
+    // One buffer for the whole value: the lake writer renders every
+    // JSON-valued cell through here, and per-level strings and joins were
+    // most of the cost of logging (see BENCHMARKS.md).
+    let mut out = Vec::new();
+    write_canonical(v, &mut out);
+    String::from_utf8(out).expect("serde_json writes UTF-8")
+}
+
+fn write_canonical(v: &Value, out: &mut Vec<u8>) {
     match v {
         Value::Object(m) => {
-            let inner: Vec<String> =
-                canonical_object(m).into_iter().map(|(k, v)| format!("{}:{v}", Value::String(k))).collect();
-            format!("{{{}}}", inner.join(","))
+            // Keys are unique, so sorting by key alone is the order of
+            // `canonical_object`.
+            let mut entries: Vec<(&String, &Value)> = m.iter().collect();
+            entries.sort_unstable_by(|a, b| a.0.cmp(b.0));
+            out.push(b'{');
+            for (i, (k, v)) in entries.into_iter().enumerate() {
+                if i > 0 {
+                    out.push(b',');
+                }
+                serde_json::to_writer(&mut *out, k).expect("a string serializes");
+                out.push(b':');
+                write_canonical(v, out);
+            }
+            out.push(b'}');
         }
         Value::Array(a) => {
-            let inner: Vec<String> = a.iter().map(canonical_json).collect();
-            format!("[{}]", inner.join(","))
+            out.push(b'[');
+            for (i, x) in a.iter().enumerate() {
+                if i > 0 {
+                    out.push(b',');
+                }
+                write_canonical(x, out);
+            }
+            out.push(b']');
         }
-        other => other.to_string(),
+        scalar => serde_json::to_writer(&mut *out, scalar).expect("a scalar serializes"),
     }
 }
 
@@ -189,4 +215,26 @@ pub enum ObservationEvent {
     Feedback { feedback: Feedback },
     /// The task has no further instruction.
     End,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::canonical_json;
+    use serde_json::json;
+
+    #[test]
+    fn canonical_json_sorts_keys_at_every_level_and_escapes() {
+        for (v, want) in [
+            (
+                json!({"b": [1, {"z": null, "a\"q": "x\ny"}], "Z": true, "a": 1.5}),
+                r#"{"Z":true,"a":1.5,"b":[1,{"a\"q":"x\ny","z":null}]}"#,
+            ),
+            (json!([]), "[]"),
+            (json!({}), "{}"),
+            (json!("é"), "\"é\""),
+            (json!(-3), "-3"),
+        ] {
+            assert_eq!(canonical_json(&v), want);
+        }
+    }
 }

@@ -95,6 +95,9 @@ for lo, hi in [(1, 10), (10, 100)]:
         rows.append((f"scale {hi}x / {lo}x tasks: peak RSS", size, f"{b['rss_kib'] / 1024:.0f} MiB", f"{a['rss_kib'] / 1024:.0f} MiB", r, "flat (~1)", r <= 1.25))
         t = b["transitions"] / a["transitions"]
         rows.append((f"scale {hi}x / {lo}x tasks: transitions", size, f"{b['transitions']:,}", f"{a['transitions']:,}", t, "(info)", None))
+        per = lambda x: cpu(x) / x["transitions"] * 1e6
+        r = per(b) / per(a)
+        rows.append((f"scale {hi}x / {lo}x tasks: CPU per transition", size, f"{per(b):.0f} us", f"{per(a):.0f} us", r, "<= 1.05", r <= 1.05))
 
 w = max(len(r[0]) for r in rows) if rows else 40
 print(f"{'comparison':<{w}} {'size':>26} {'ours':>12} {'peer':>12} {'ratio':>7}  {'target':<9} met")

@@ -13,9 +13,14 @@ import os
 import sys
 
 crit, res, scale_base = sys.argv[1], sys.argv[2], int(sys.argv[3])
+# Only the rows this run measured: criterion keeps older groups' results.
+want = set(os.environ.get("ROWS", "logging mcap metrics replay scale").split())
 
 
 def median_s(group, name):
+    row = {"campaign": "logging", "mcap_write": "mcap", "replay_depth18": "replay"}[group.split("/")[0]]
+    if row not in want:
+        return None
     p = os.path.join(crit, group.replace("/", "_"), name, "new", "estimates.json")
     if not os.path.exists(p):
         return None

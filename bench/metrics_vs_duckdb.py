@@ -52,8 +52,11 @@ def magma_once():
 
 
 duck_once()  # warm the page cache for both
-magma_times = [magma_once()[0] for _ in range(repeats)]
-duck_runs = [duck_once() for _ in range(repeats)]
+# Alternate the engines so that load on a shared machine hits both alike.
+magma_times, duck_runs = [], []
+for _ in range(repeats):
+    magma_times.append(magma_once()[0])
+    duck_runs.append(duck_once())
 duck_times = [t for t, _ in duck_runs]
 # The same positive-example counts on both sides: the engines agree.
 ours = subprocess.run(
@@ -62,9 +65,9 @@ ours = subprocess.run(
 ).stdout
 theirs = sorted((r[0], r[5]) for r in duck_runs[0][1][1] if r[2] == "positive_examples")
 assert [(x["run"], x["value"]) for x in json.loads(ours)] == theirs, (ours, theirs)
-transitions = duckdb.sql(
+transitions = duckdb.connect().execute(
     f"SELECT COUNT(*) FROM read_parquet('{lake}/tables/transitions/*/*.parquet')"
-).fetchone()[0]
+).fetchall()[0][0]
 print(json.dumps({
     "transitions": transitions,
     "magma_s": min(magma_times),

@@ -138,3 +138,20 @@ pub fn query_json(bin: &str, lake: &str, sql: &str) -> Vec<serde_json::Value> {
     assert_eq!(r.code, 0, "{r:?}");
     serde_json::from_str(&r.stdout).expect("JSON rows")
 }
+
+/// Runs `magma gen` with `args` into run `run` of `lake`, then `lake check`
+/// and `replay verify` on it, asserting each succeeds; returns the run's
+/// events.
+pub fn gen_checked(bin: &str, lake: &Path, run_name: &str, args: &[&str]) -> Vec<magma_schemas::events::Event> {
+    let l = lake.to_str().expect("UTF-8 path");
+    let mut all = vec!["gen", "--lake", l, "--run", run_name];
+    all.extend_from_slice(args);
+    let r = run(bin, &all);
+    assert_eq!(r.code, 0, "{r:?}");
+    let r = run(bin, &["lake", "check", "--lake", l]);
+    assert_eq!(r.code, 0, "{r:?}");
+    let r = run(bin, &["replay", "verify", "--lake", l, "--run", run_name]);
+    assert_eq!(r.code, 0, "{r:?}");
+    assert!(r.stdout.contains("every state hash matches"), "{}", r.stdout);
+    run_events(lake, run_name)
+}

@@ -20,17 +20,9 @@ fn scratch(name: &str) -> PathBuf {
 /// Collects run `t` into `lake`, checks and verifies it; returns its events
 /// and its `run.json` config.
 fn collect(lake: &Path, extra: &[&str]) -> (Vec<Event>, serde_json::Value) {
-    let l = lake.to_str().unwrap();
-    let mut args = vec!["gen", "--lake", l, "--run", "t", "--tasks", "14", "--seed", "3"];
+    let mut args = vec!["--tasks", "14", "--seed", "3"];
     args.extend_from_slice(extra);
-    let r = run(BIN, &args);
-    assert_eq!(r.code, 0, "{r:?}");
-    let r = run(BIN, &["lake", "check", "--lake", l]);
-    assert_eq!(r.code, 0, "{r:?}");
-    let r = run(BIN, &["replay", "verify", "--lake", l, "--run", "t"]);
-    assert_eq!(r.code, 0, "{r:?}");
-    assert!(r.stdout.contains("every state hash matches"), "{}", r.stdout);
-    let evs = magma_tests::run_events(lake, "t");
+    let evs = magma_tests::gen_checked(BIN, lake, "t", &args);
     let cfg: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(lake.join("runs/t/run.json")).unwrap()).unwrap();
     let cfg = cfg.get("config").cloned().unwrap_or(cfg);

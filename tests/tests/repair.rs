@@ -20,17 +20,9 @@ fn scratch(name: &str) -> PathBuf {
 
 /// Collects run `t` with `--jobs jobs`, checks and verifies it; returns its events.
 fn collect(lake: &Path, jobs: &str, extra: &[&str]) -> Vec<Event> {
-    let l = lake.to_str().unwrap();
-    let mut args = vec!["gen", "--lake", l, "--run", "t", "--tasks", "21", "--seed", "5", "--jobs", jobs];
+    let mut args = vec!["--tasks", "21", "--seed", "5", "--jobs", jobs];
     args.extend_from_slice(extra);
-    let r = run(BIN, &args);
-    assert_eq!(r.code, 0, "{r:?}");
-    let r = run(BIN, &["lake", "check", "--lake", l]);
-    assert_eq!(r.code, 0, "{r:?}");
-    let r = run(BIN, &["replay", "verify", "--lake", l, "--run", "t"]);
-    assert_eq!(r.code, 0, "{r:?}");
-    assert!(r.stdout.contains("every state hash matches"), "{}", r.stdout);
-    magma_tests::run_events(lake, "t")
+    magma_tests::gen_checked(BIN, lake, "t", &args)
 }
 
 /// Collects with `--jobs 1` and `--jobs 2` into two lakes, asserts equal

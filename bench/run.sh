@@ -9,6 +9,8 @@
 #
 # Environment:
 #   MAGMA_BIN=PATH     use this release `magma` binary instead of building one
+#   BATCH_TASKS=N      tasks per batch of the metrics lake (default 256: a
+#                      long campaign's files, not 8-task crash units)
 #   SCALE_BASE=N       tasks per block of the 1x scale run (default 5; 10x and
 #                      100x follow)
 #   ROWS="..."         the rows to run, of: logging mcap metrics replay scale
@@ -21,6 +23,7 @@ export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-${HOME:-/root}/.cache/magma-lake/ta
 cache="${HOME:-/root}/.cache/magma-lake/bench"
 mkdir -p "$cache"
 per_block="${1:-2500}"
+batch_tasks="${BATCH_TASKS:-256}"
 scale_base="${SCALE_BASE:-5}"
 rows="${ROWS:-logging mcap metrics replay scale}"
 out="$cache/results"
@@ -102,15 +105,17 @@ if want metrics; then
     "$venv/bin/pip" install --quiet --disable-pip-version-check -r "$reqs"
   fi
 
-  # The lake: magma-gen over the symbolic plan, TASKS_PER_BLOCK tasks per block.
-  lake="$cache/lake-symbolic-$per_block"
+  # The lake: magma-gen over the symbolic plan, TASKS_PER_BLOCK tasks per
+  # block, BATCH_TASKS tasks per batch (so per Parquet file of each table).
+  lake="$cache/lake-symbolic-$per_block-b$batch_tasks"
   if [ ! -f "$lake/.complete" ]; then
     rm -rf "$lake"
     plan="$cache/plan-$per_block.toml"
     sed "s/^tasks = .*/tasks = $per_block/" bench/plans/symbolic.toml > "$plan"
     echo "generating $lake ..." >&2
     /usr/bin/time -f "generated in %e s, peak RSS %M KiB" \
-      "$magma" gen --lake "$lake" --run mg --collector magma-gen --plan "$plan" --jobs "$(nproc)" >&2
+      "$magma" gen --lake "$lake" --run mg --collector magma-gen --plan "$plan" \
+      --batch-tasks "$batch_tasks" --jobs "$(nproc)" >&2
     touch "$lake/.complete"
   fi
 

@@ -106,7 +106,7 @@ enum Command {
         /// Re-execute from the lake: rebuild each --from-node state of the existing run --run by
         /// replay, expand it with the run's policy and coach, and commit the new branches as a new
         /// batch of the same run. The same nodes and --branching again add nothing.
-        #[arg(long, requires = "from_node", conflicts_with_all = ["collector", "plan", "tasks", "resume"])]
+        #[arg(long, requires = "from_node", conflicts_with_all = ["collector", "plan", "tasks", "resume", "batch_tasks"])]
         extend: bool,
         /// A node id to expand (with --extend); repeatable.
         #[arg(long, value_name = "ID", requires = "extend")]
@@ -117,6 +117,10 @@ enum Command {
         /// Tasks (so model requests) in flight at once; never changes the lake's structure.
         #[arg(long, default_value_t = 1)]
         concurrency: usize,
+        /// Consecutive tasks per batch: the unit of commit and of --resume, and one Parquet file per
+        /// table. Larger batches mean fewer, larger files (faster SQL) and more work lost to a kill.
+        #[arg(long, default_value_t = magma_ingest::generate::BATCH_TASKS)]
+        batch_tasks: usize,
     },
     /// Run a policy on a fixed evaluation suite and report CSR, CGC and recovery rate.
     Eval {
@@ -340,6 +344,7 @@ fn run(cli: Cli) -> Result<()> {
             from_node,
             simuser,
             concurrency,
+            batch_tasks,
         } => {
             if extend {
                 let lake = Lake::open(&lake)?;
@@ -382,6 +387,7 @@ fn run(cli: Cli) -> Result<()> {
                 coach,
                 simuser,
                 concurrency,
+                batch_tasks,
             };
             cfg.validate()?;
             let lake = Lake::create_or_open(&lake)?;
@@ -647,6 +653,7 @@ fn demo(lake_dir: &Path, out: &Path, tasks: u64) -> Result<()> {
             coach: coach.into(),
             simuser: "template".into(),
             concurrency: 1,
+            batch_tasks: magma_ingest::generate::BATCH_TASKS,
         };
         cfg.validate()?;
         let t1 = Instant::now();

@@ -50,6 +50,7 @@ fn main() {
             coach: "none".into(),
             simuser: "template".into(),
             concurrency,
+            batch_tasks: magma_ingest::generate::BATCH_TASKS,
         };
         let t0 = Instant::now();
         run_collection(&lake, &cfg, 1, false, &|_, _| {}).expect("campaign");

@@ -24,6 +24,7 @@ fn main() {
         coach: "oracle".into(),
         simuser: "template".into(),
         concurrency: 1,
+        batch_tasks: magma_ingest::generate::BATCH_TASKS,
     };
     cfg.validate().expect("config");
     let lake = Lake::create_or_open(std::path::Path::new(lake)).expect("lake");

@@ -308,6 +308,7 @@ pub fn run_eval(lake: &Lake, cfg: &EvalConfig, progress: &(dyn Fn(u32, u32) + Sy
         coach: "none".into(),
         simuser: "template".into(),
         concurrency: cfg.concurrency,
+        batch_tasks: crate::generate::BATCH_TASKS,
     };
     let report = run_collection(lake, &gen_cfg, cfg.jobs, true, progress)?;
     let (overall, by_scenario, model_calls, failed_calls) = score_run(lake, &cfg.run, cfg.suite.kind)?;

@@ -1,5 +1,5 @@
 //! `magma gen`: runs a collector over a plan into the lake. Tasks are grouped
-//! into fixed batches (`BATCH_TASKS` consecutive tasks); each batch runs on
+//! into fixed batches (`--batch-tasks` consecutive tasks, `BATCH_TASKS` by default); each batch runs on
 //! one rayon worker, writes its own files and commits on its own. The content
 //! of a batch depends only on its tasks, so the lake is byte-identical
 //! whatever `--jobs` is, and a resumed run equals an uninterrupted one.
@@ -28,8 +28,13 @@ use crate::record::Recorder;
 use crate::repair::{CLEANER_ATTEMPTS, collect_autotraj, collect_cleaner};
 use crate::simuser::parse_simuser;
 
-/// Tasks per batch: the most a killed run can lose per worker.
+/// Tasks per batch by default: the most a killed run can lose per worker.
+/// Each batch writes one MCAP file and one Parquet file per table, so a
+/// campaign of many tasks reads better with larger batches (`--batch-tasks`).
 pub const BATCH_TASKS: usize = 8;
+/// Bound on `--batch-tasks`: a batch's rows are buffered in memory until it
+/// commits.
+pub const BATCH_TASKS_MAX: usize = 4096;
 /// Bound on `--jobs`.
 pub const JOBS_MAX: usize = 256;
 /// The collectors this build has.
@@ -61,6 +66,9 @@ pub struct GenConfig {
     /// Tasks in flight at once (`--concurrency`); never changes the lake's
     /// structure, so `run.json` does not record it.
     pub concurrency: usize,
+    /// Consecutive tasks per batch (`--batch-tasks`): the unit of commit, of
+    /// `--resume` and of the lake's files. Recorded in `run.json`.
+    pub batch_tasks: usize,
 }
 
 impl GenConfig {
@@ -75,7 +83,7 @@ impl GenConfig {
             "coach": self.coach,
             "branching": self.branching,
             "injection": self.injection,
-            "batch_tasks": BATCH_TASKS,
+            "batch_tasks": self.batch_tasks,
             "plan": self.plan,
             "format": FORMAT_VERSION,
             "events_version": EVENTS_VERSION,
@@ -139,6 +147,9 @@ impl GenConfig {
         }
         if self.concurrency == 0 || self.concurrency > CONCURRENCY_MAX {
             return Err(Error::Usage(format!("--concurrency must be 1..={CONCURRENCY_MAX}, got {}", self.concurrency)));
+        }
+        if self.batch_tasks == 0 || self.batch_tasks > BATCH_TASKS_MAX {
+            return Err(Error::Usage(format!("--batch-tasks must be 1..={BATCH_TASKS_MAX}, got {}", self.batch_tasks)));
         }
         if self.branching == 0 || self.branching > BRANCHING_MAX {
             return Err(Error::Usage(format!("--branching must be 1..={BRANCHING_MAX}, got {}", self.branching)));
@@ -256,21 +267,21 @@ pub fn run_collection(
         )?;
         w.commit()?;
     }
-    let batches: Vec<(usize, &[PlannedTask])> = tasks.chunks(BATCH_TASKS).enumerate().collect();
+    let batches: Vec<(usize, &[PlannedTask])> = tasks.chunks(cfg.batch_tasks).enumerate().collect();
     report.batches = batches.len();
     let pending: Vec<&(usize, &[PlannedTask])> =
         batches.iter().filter(|(b, _)| !committed.contains(&batch_name(*b))).collect();
     report.batches_resumed = batches.len() - pending.len();
-    let done = AtomicU32::new((report.batches_resumed * BATCH_TASKS).min(tasks.len()) as u32);
+    let done = AtomicU32::new((report.batches_resumed * cfg.batch_tasks).min(tasks.len()) as u32);
     let total = tasks.len() as u32;
     progress(done.load(Ordering::Relaxed), total);
     let data = Data::embedded();
     // `--concurrency` tasks in flight: enough batch workers, each running up
     // to a batch's tasks on their own threads; the gate bounds the total.
-    let per_batch = cfg.concurrency.min(BATCH_TASKS);
+    let per_batch = cfg.concurrency.min(cfg.batch_tasks);
     // Twice the batches the gate can keep busy, so the next batch's tasks
     // take the permits a batch's stragglers free.
-    let workers = if cfg.concurrency > 1 { jobs.max(2 * cfg.concurrency.div_ceil(BATCH_TASKS)) } else { jobs };
+    let workers = if cfg.concurrency > 1 { jobs.max(2 * cfg.concurrency.div_ceil(cfg.batch_tasks)) } else { jobs };
     let gate = Gate::new(jobs.max(cfg.concurrency));
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(workers)

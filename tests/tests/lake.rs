@@ -123,6 +123,49 @@ fn a_second_gen_without_resume_is_refused_and_resume_of_a_finished_run_is_a_no_o
 }
 
 #[test]
+fn batch_tasks_sets_the_files_per_run_and_is_part_of_the_run() {
+    let lake = scratch("batch-tasks");
+    let l = lake.to_str().unwrap();
+    let mut args = gen_args(l, "2", false);
+    args.extend(["--batch-tasks", "20"]);
+    let r = run(BIN, &args);
+    assert_eq!(r.code, 0, "{r:?}");
+    // 48 tasks in batches of 20: 3 batches (20, 20, 8) besides the run's own.
+    assert!(r.stdout.contains("48 tasks in 3 batches"), "{}", r.stdout);
+    let ingest_lake = magma_ingest::Lake::open(&lake).unwrap();
+    let commits = ingest_lake.commits("r").unwrap();
+    let batches: Vec<&str> = commits.iter().map(|c| c.batch.as_str()).filter(|b| *b != "run").collect();
+    assert_eq!(batches, ["batch-000000", "batch-000001", "batch-000002"]);
+    let config = ingest_lake.read_run_config("r").unwrap();
+    assert_eq!(config["batch_tasks"], 20);
+    // The same events as the default batching: only the files differ.
+    let default = reference("batch-tasks-default");
+    // (the run's first event records its configuration, batch size included).
+    let body = |lake: &Path| {
+        let mut events = magma_tests::run_events(lake, "r");
+        let n = events.len();
+        events.retain(|e| !matches!(e, magma_schemas::events::Event::RunStarted(_)));
+        assert_eq!(events.len(), n - 1);
+        events
+    };
+    assert_eq!(body(&lake), body(&default));
+    let r = run(BIN, &["lake", "check", "--lake", l]);
+    assert_eq!(r.code, 0, "{r:?}");
+    let r = run(BIN, &["replay", "verify", "--lake", l, "--run", "r"]);
+    assert_eq!(r.code, 0, "{r:?}");
+    // Resuming with another batch size would cut the tasks differently.
+    let before = digests(&lake);
+    let mut other = gen_args(l, "1", true);
+    other.extend(["--batch-tasks", "8"]);
+    assert_one_line_error(&run(BIN, &other), "other settings");
+    assert_eq!(digests(&lake), before);
+    let mut bad = gen_args(l, "1", false);
+    bad[4] = "r2";
+    bad.extend(["--batch-tasks", "0"]);
+    assert_one_line_error(&run(BIN, &bad), "--batch-tasks must be 1..=4096");
+}
+
+#[test]
 fn rebuild_regenerates_parquet_from_mcap_alone() {
     let lake = reference("rebuild");
     let l = lake.to_str().unwrap();

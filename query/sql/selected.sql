@@ -14,18 +14,7 @@
 -- correction before recovery, then the smallest child) is kept. A label's
 -- `child` is the logged transition it came from (the autotraj prefix) or
 -- NULL (an unexecuted candidate, whose action is `label_action`).
-WITH ranked AS (
-    SELECT s.*,
-           ROW_NUMBER() OVER (PARTITION BY s.run, s.node ORDER BY s.succ DESC, s.rollouts DESC, s.child ASC) AS rank
-    FROM subtree_success s
-    WHERE s.succ > 0
-),
-validated AS (
-    SELECT run, task, stage, step, node, child, origin, rollouts, successes, succ
-    FROM ranked
-    WHERE rank = 1
-),
-label_runs AS (
+WITH label_runs AS (
     SELECT run, collector FROM runs WHERE collector IN ('no-reexec', 'autotraj')
 ),
 candidate AS (
@@ -55,19 +44,32 @@ label AS (
     JOIN nodes n ON n.run = t.run AND n.node = t.child
     WHERE t.step < i.diagnosed_step
 ),
-label_ranked AS (
-    SELECT l.*,
-           ROW_NUMBER() OVER (PARTITION BY l.run, l.node ORDER BY l.intervention, l.kind_order, l.child) AS rank
+-- Every candidate row of a state, validated actions first (source_order 0)
+-- in their order, then labels in theirs. Within validated rows
+-- `intervention` and `kind_order` are NULL alike, within labels `succ` and
+-- `rollouts` are, so one ordering ranks both; the first row of a state is
+-- its selection. One ranking over one union reads `subtree_success` once.
+pick AS (
+    SELECT s.run, s.task, s.stage, s.node, s.child, s.origin, 'validated' AS source,
+           s.rollouts, s.successes, s.succ,
+           CAST(NULL AS BIGINT) AS intervention, CAST(NULL AS VARCHAR) AS label_action,
+           0 AS source_order, CAST(NULL AS BIGINT) AS kind_order
+    FROM subtree_success s
+    WHERE s.succ > 0
+    UNION ALL
+    SELECT l.run, l.task, l.stage, l.node, l.child, l.origin, 'label' AS source,
+           CAST(NULL AS BIGINT) AS rollouts, CAST(NULL AS BIGINT) AS successes, CAST(NULL AS DOUBLE) AS succ,
+           l.intervention, l.label_action,
+           1 AS source_order, l.kind_order
     FROM label l
-    WHERE NOT EXISTS (SELECT 1 FROM validated v WHERE v.run = l.run AND v.node = l.node)
+),
+ranked AS (
+    SELECT p.*,
+           ROW_NUMBER() OVER (PARTITION BY p.run, p.node
+                              ORDER BY p.source_order, p.succ DESC, p.rollouts DESC,
+                                       p.intervention, p.kind_order, p.child) AS rank
+    FROM pick p
 )
-SELECT v.run, v.task, v.stage, v.node, v.child, v.origin, 'validated' AS source,
-       v.rollouts, v.successes, v.succ,
-       CAST(NULL AS BIGINT) AS intervention, CAST(NULL AS VARCHAR) AS label_action
-FROM validated v
-UNION ALL
-SELECT l.run, l.task, l.stage, l.node, l.child, l.origin, 'label' AS source,
-       CAST(NULL AS BIGINT) AS rollouts, CAST(NULL AS BIGINT) AS successes, CAST(NULL AS DOUBLE) AS succ,
-       l.intervention, l.label_action
-FROM label_ranked l
-WHERE l.rank = 1
+SELECT run, task, stage, node, child, origin, source, rollouts, successes, succ, intervention, label_action
+FROM ranked
+WHERE rank = 1

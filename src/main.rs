@@ -24,6 +24,11 @@ use magma_query::{LakeSession, SessionOptions};
 use magma_replay::{Data, GenOptions, TaskSpec, World, scenario_info};
 use magma_schemas::ScenarioId;
 
+/// mimalloc instead of glibc's malloc: query execution allocates and frees
+/// small buffers per batch and per group (BENCHMARKS.md, metrics profile).
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 #[derive(Parser)]
 #[command(name = "magma", version, about = "magma-lake: MAGMA-GEN rollout trees as an event-sourced data lake")]
 struct Cli {

@@ -3,6 +3,8 @@
 
 use std::collections::BTreeMap;
 
+use arrow::array::RecordBatch;
+use arrow::datatypes::SchemaRef;
 use serde_json::{Map, Value};
 
 use crate::LakeSession;
@@ -12,7 +14,10 @@ use crate::session::sql_literal;
 
 /// A result as JSON row objects (small results only).
 pub fn rows(session: &LakeSession, sql: &str) -> Result<Vec<Map<String, Value>>> {
-    let (schema, batches) = session.query(sql, false)?;
+    json_rows(session.query(sql, false)?)
+}
+
+fn json_rows((schema, batches): (SchemaRef, Vec<RecordBatch>)) -> Result<Vec<Map<String, Value>>> {
     let text = render(&schema, &batches, Format::Json)?;
     let v: Vec<Value> = serde_json::from_str(&text).map_err(|e| Error::Usage(format!("result JSON: {e}")))?;
     Ok(v.into_iter().filter_map(|r| if let Value::Object(m) = r { Some(m) } else { None }).collect())
@@ -61,7 +66,17 @@ pub fn table2(session: &LakeSession, runs: &[String]) -> Result<Table2> {
     let mut coverage = vec![String::from("-"); n];
     let mut reached = vec![String::from("-"); n];
     let mut completed = vec![String::from("-"); n];
-    for r in rows(session, &format!("SELECT * FROM stage_coverage {filter}"))? {
+    // The three views at once (they read the same files).
+    let mut results = session
+        .query_all(&[
+            format!("SELECT * FROM stage_coverage {filter}"),
+            format!("SELECT * FROM budget {filter}"),
+            format!("SELECT * FROM proposals {filter}"),
+        ])
+        .into_iter();
+    let mut next = || json_rows(results.next().expect("three results")?);
+    let (coverage_rows, budget_rows, proposal_rows) = (next()?, next()?, next()?);
+    for r in coverage_rows {
         let Some(i) = col(&text(r.get("run"))) else { continue };
         columns[i].collector = text(r.get("collector"));
         columns[i].policy = text(r.get("policy"));
@@ -79,7 +94,7 @@ pub fn table2(session: &LakeSession, runs: &[String]) -> Result<Table2> {
     let mut calls: BTreeMap<(usize, String, String), Vec<i64>> = BTreeMap::new();
     let mut transitions = vec![0i64; n];
     let mut positives = vec![0i64; n];
-    for r in rows(session, &format!("SELECT * FROM budget {filter}"))? {
+    for r in budget_rows {
         let Some(i) = col(&text(r.get("run"))) else { continue };
         let value = int(r.get("value"));
         match text(r.get("resource")).as_str() {
@@ -95,7 +110,7 @@ pub fn table2(session: &LakeSession, runs: &[String]) -> Result<Table2> {
     }
     let mut proposed = vec![[0i64; 2]; n];
     let mut validated = vec![[0i64; 2]; n];
-    for r in rows(session, &format!("SELECT * FROM proposals {filter}"))? {
+    for r in proposal_rows {
         let Some(i) = col(&text(r.get("run"))) else { continue };
         let k = usize::from(text(r.get("kind")) == "recovery");
         proposed[i][k] = int(r.get("proposed"));

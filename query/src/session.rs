@@ -13,6 +13,7 @@ use datafusion::datasource::MemTable;
 use datafusion::datasource::file_format::parquet::ParquetFormat;
 use datafusion::datasource::listing::{ListingOptions, ListingTable, ListingTableConfig, ListingTableUrl};
 use datafusion::error::DataFusionError;
+use datafusion::execution::cache::cache_manager::CacheManagerConfig;
 use datafusion::execution::disk_manager::{DiskManagerBuilder, DiskManagerMode};
 use datafusion::execution::memory_pool::FairSpillPool;
 use datafusion::execution::runtime_env::RuntimeEnvBuilder;
@@ -29,6 +30,12 @@ use crate::views::VIEWS;
 /// Default bound on the memory a query's operators may hold before they
 /// spill (sorts, aggregations, joins): 2 GiB.
 pub const MEMORY_LIMIT_DEFAULT: usize = 2 << 30;
+
+/// Caps of the session's caches of file listings, file statistics and
+/// Parquet footers (see `LakeSession::open`).
+const CACHE_LIST_LIMIT: usize = 64 << 20;
+const CACHE_STATISTICS_LIMIT: usize = 256 << 20;
+const CACHE_METADATA_LIMIT: usize = 1 << 30;
 
 #[derive(Clone, Debug)]
 pub struct SessionOptions {
@@ -98,7 +105,21 @@ impl LakeSession {
             }
             None => DiskManagerBuilder::default().with_mode(DiskManagerMode::OsTmpDirectory),
         };
+        // One session runs several queries over the same files (`magma
+        // metrics` runs three, each planning its views again): list each
+        // table once and read each file's footer and statistics once. The
+        // default caps (1 MiB of listings, 20 MiB of statistics, 50 MiB of
+        // footers) hold a few thousand small files, fewer than a lake of a
+        // long campaign has, and an evicting cache re-reads every file per
+        // query. The caps bound what the caches may hold, not what they
+        // take; the lake's files never change under a session (batches are
+        // immutable once committed, and a session refuses uncommitted ones).
+        let caches = CacheManagerConfig::default()
+            .with_list_files_cache_limit(CACHE_LIST_LIMIT)
+            .with_file_statistics_cache_limit(CACHE_STATISTICS_LIMIT)
+            .with_metadata_cache_limit(CACHE_METADATA_LIMIT);
         let env = RuntimeEnvBuilder::new()
+            .with_cache_manager(caches)
             .with_memory_pool(Arc::new(FairSpillPool::new(opts.memory_limit)))
             .with_disk_manager_builder(disk)
             .build_arc()?;
@@ -194,29 +215,48 @@ impl LakeSession {
     /// memory tables, `COPY` to a file) but never on the lake's tables,
     /// which only `magma gen` appends to.
     pub fn query(&self, sql: &str, allow_write: bool) -> Result<(SchemaRef, Vec<RecordBatch>)> {
-        self.block_on(async {
-            let plan = self.ctx.state().create_logical_plan(sql).await.map_err(|e| describe(&e, sql))?;
-            if !allow_write {
-                SQLOptions::new()
-                    .with_allow_ddl(false)
-                    .with_allow_dml(false)
-                    .verify_plan(&plan)
-                    .map_err(|e| format!("{} (queries are read-only; pass --allow-write)", describe(&e, sql)))?;
-            } else if let LogicalPlan::Dml(d) = &plan
-                && table_names().contains(&d.table_name.table())
-            {
-                return Err(format!(
-                    "table {} belongs to the lake and only `magma gen` appends to it",
-                    d.table_name.table()
-                ));
-            }
-            let df = self.ctx.execute_logical_plan(plan).await.map_err(|e| describe(&e, sql))?;
-            let schema: SchemaRef = Arc::new(df.schema().as_arrow().clone());
-            let batches = df.collect().await.map_err(|e| describe(&e, sql))?;
-            Ok((schema, batches))
-        })
-        .map_err(Error::Query)
+        self.block_on(run_query(self.ctx.clone(), sql.to_string(), allow_write)).map_err(Error::Query)
     }
+
+    /// Runs read-only queries at once on the session's threads and returns
+    /// their results in order: independent queries over the same files
+    /// (`magma metrics`) keep both cores busy where one query's plan has a
+    /// serial phase (a hash join's build side, a final aggregation).
+    pub fn query_all(&self, sqls: &[String]) -> Vec<Result<(SchemaRef, Vec<RecordBatch>)>> {
+        let tasks: Vec<_> =
+            sqls.iter().map(|sql| self.runtime.spawn(run_query(self.ctx.clone(), sql.clone(), false))).collect();
+        tasks
+            .into_iter()
+            .map(|t| match self.block_on(t) {
+                Ok(r) => r.map_err(Error::Query),
+                Err(e) => Err(Error::Query(format!("query task failed: {e}"))),
+            })
+            .collect()
+    }
+}
+
+async fn run_query(
+    ctx: SessionContext,
+    sql: String,
+    allow_write: bool,
+) -> std::result::Result<(SchemaRef, Vec<RecordBatch>), String> {
+    let sql = sql.as_str();
+    let plan = ctx.state().create_logical_plan(sql).await.map_err(|e| describe(&e, sql))?;
+    if !allow_write {
+        SQLOptions::new()
+            .with_allow_ddl(false)
+            .with_allow_dml(false)
+            .verify_plan(&plan)
+            .map_err(|e| format!("{} (queries are read-only; pass --allow-write)", describe(&e, sql)))?;
+    } else if let LogicalPlan::Dml(d) = &plan
+        && table_names().contains(&d.table_name.table())
+    {
+        return Err(format!("table {} belongs to the lake and only `magma gen` appends to it", d.table_name.table()));
+    }
+    let df = ctx.execute_logical_plan(plan).await.map_err(|e| describe(&e, sql))?;
+    let schema: SchemaRef = Arc::new(df.schema().as_arrow().clone());
+    let batches = df.collect().await.map_err(|e| describe(&e, sql))?;
+    Ok((schema, batches))
 }
 
 /// The visible (not temporary) Parquet files under a table directory.

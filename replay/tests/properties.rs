@@ -1,7 +1,8 @@
 //! Determinism properties over many seeds of every scenario: live and replay
 //! agree hash for hash, a snapshot restored and continued equals the straight
-//! run, replay from a stage checkpoint equals replay from the root, two runs are byte-equal, and interface randomization never changes
-//! the latent task. Action scripts mix the expert with seeded mistakes so the
+//! run, replay from a stage checkpoint equals replay from the root, the state
+//! hash is stable and tells states apart, two runs are byte-equal, and interface
+//! randomization never changes the latent task. Action scripts mix the expert with seeded mistakes so the
 //! error paths are exercised too. A failure prints its scenario and seed.
 
 use std::sync::Arc;
@@ -121,6 +122,61 @@ fn replay_from_a_stage_checkpoint_equals_replay_from_the_root() {
                 assert_eq!(w.hash(), hashes[i], "{id} seed {seed}: replay from a checkpoint to depth {}", i + 1);
             }
             assert_eq!(replay_from(&cps, &[]).hash(), World::new(spec.clone()).hash(), "{id} seed {seed}");
+        }
+    }
+}
+
+#[test]
+fn the_state_hash_is_stable_and_tells_states_apart() {
+    use std::collections::BTreeMap;
+    // Every state of many runs: equal hashes exactly when the canonical
+    // encodings are equal, and the hash is blake3 of that encoding.
+    let mut by_hash: BTreeMap<magma_schemas::StateHash, Vec<u8>> = BTreeMap::new();
+    let mut states = 0;
+    for id in ScenarioId::ALL {
+        for seed in seeds(id).take(6) {
+            let spec = generated(id, seed, None, 20);
+            let (_, actions, hashes) = noisy_run(spec.clone(), seed);
+            let mut w = World::new(spec.clone());
+            for (a, h) in actions.iter().zip(&hashes) {
+                w.step(a);
+                let bytes = w.canonical_bytes();
+                assert_eq!(w.hash(), *h, "{id} seed {seed}: the same world, the same hash");
+                assert_eq!(w.clone().hash(), *h, "{id} seed {seed}: a clone has the hash");
+                let h3 = blake3::hash(&bytes);
+                assert_eq!(&h.0[..], &h3.as_bytes()[..16], "{id} seed {seed}");
+                states += 1;
+                if let Some(prev) = by_hash.insert(*h, bytes.clone()) {
+                    assert_eq!(prev, bytes, "{id} seed {seed}: two states, one hash");
+                }
+            }
+        }
+    }
+    // Along one path every step changes the state (a trace record or a
+    // verdict is added), and runs differ by task: all states are distinct.
+    assert_eq!(by_hash.len(), states);
+    // The same task under another seed, or with another interface, is another state.
+    let a = World::new(generated(ScenarioId::WarehouseSorting, 1, None, 20));
+    let b = World::new(generated(ScenarioId::WarehouseSorting, 2, None, 20));
+    assert_ne!(a.hash(), b.hash());
+}
+
+#[test]
+fn actions_read_back_from_json_replay_to_the_logged_hashes() {
+    // The lake logs actions as JSON and replays what it reads back: the
+    // hash must not see how an action reached the world.
+    for id in ScenarioId::ALL {
+        for seed in seeds(id).take(6) {
+            let spec = generated(id, seed, None, 20);
+            let (_, actions, hashes) = noisy_run(spec.clone(), seed);
+            let text = serde_json::to_string(&actions).unwrap();
+            let back: Vec<Action> = serde_json::from_str(&text).unwrap();
+            assert_eq!(back, actions);
+            let mut w = World::new(spec.clone());
+            for (i, a) in back.iter().enumerate() {
+                w.step(a);
+                assert_eq!(w.hash(), hashes[i], "{id} seed {seed} step {i}");
+            }
         }
     }
 }

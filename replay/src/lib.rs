@@ -25,4 +25,7 @@ pub use interface::{CanonCall, Interface};
 pub use perturb::{PerturbFamily, Perturbation};
 pub use rng::Rng;
 pub use scenario::{GenOptions, RuleSlip, Scenario};
-pub use world::{Checkpoint, ScenarioInfo, TaskSpec, World, replay, replay_from, scenario_info, stage_checkpoints};
+pub use world::{
+    CHECKPOINT_EVERY, Checkpoint, ScenarioInfo, TaskSpec, World, checkpoints, replay, replay_from, scenario_info,
+    stage_checkpoints,
+};

@@ -431,11 +431,19 @@ pub fn replay(spec: Arc<TaskSpec>, actions: &[Action]) -> World {
     w
 }
 
-/// A snapshot of a world at a stage start, with the number of actions folded
-/// from the root to reach it. Replay to a node below it restores the
-/// snapshot and folds only the actions since the stage began, instead of the
-/// whole path from the root: the stage's perturbations were drawn at its
-/// start and are part of the snapshot, so the fold is exact.
+/// Actions between checkpoints within a stage, by default: `checkpoints`
+/// snapshots every stage start and every `CHECKPOINT_EVERY`-th state into a
+/// stage. Chosen by measurement (see `benches/checkpoint.rs`, group
+/// `replay_spacing`): replay to a node costs one clone, at most
+/// `CHECKPOINT_EVERY - 1` transitions and the hash; the checkpoints of a
+/// path of `d` actions hold about `d / CHECKPOINT_EVERY + stages` worlds.
+pub const CHECKPOINT_EVERY: u32 = 2;
+
+/// A snapshot of a world reached by folding a path from the root, with the
+/// number of actions folded. Replay to a node below it restores the snapshot
+/// and folds only the actions since, instead of the whole path from the
+/// root: the world is the whole state (the stage's perturbations were drawn
+/// at its start and are part of it), so the fold is exact.
 #[derive(Clone, Debug)]
 pub struct Checkpoint {
     world: World,
@@ -450,6 +458,11 @@ impl Checkpoint {
 
     pub fn stage(&self) -> u32 {
         self.world.stage()
+    }
+
+    /// Steps into its stage (0 at a stage start).
+    pub fn stage_steps(&self) -> u32 {
+        self.world.stage_steps()
     }
 
     /// The world at the checkpoint.
@@ -468,33 +481,48 @@ impl Checkpoint {
 }
 
 impl World {
-    /// A checkpoint of this state, reached by `depth` actions from the root;
-    /// `None` unless it is the start of a stage.
-    pub fn checkpoint(&self, depth: usize) -> Option<Checkpoint> {
-        (!self.done() && self.stage_steps() == 0).then(|| Checkpoint { world: self.clone(), depth })
+    /// A checkpoint of this state; its depth is the world's own
+    /// (`World::depth`), so it is where the fold that built the world got to.
+    pub fn checkpoint(&self) -> Checkpoint {
+        Checkpoint { world: self.clone(), depth: self.depth() }
     }
 }
 
-/// The checkpoints along a path: the root and every stage start reached by
-/// folding `actions`, in order of depth.
-pub fn stage_checkpoints(spec: Arc<TaskSpec>, actions: &[Action]) -> Vec<Checkpoint> {
+/// The checkpoints along a path: the root, every stage start, and every
+/// `every`-th state into a stage reached by folding `actions`, in order of
+/// depth. `every = u32::MAX` keeps stage starts only (`stage_checkpoints`).
+pub fn checkpoints(spec: Arc<TaskSpec>, actions: &[Action], every: u32) -> Vec<Checkpoint> {
+    assert!(every >= 1, "checkpoints every 0 actions");
     let mut w = World::new(spec);
-    let mut out: Vec<Checkpoint> = w.checkpoint(0).into_iter().collect();
-    for (i, a) in actions.iter().enumerate() {
+    let mut out = vec![w.checkpoint()];
+    for a in actions {
         if w.done() {
             break;
         }
         w.step(a);
-        out.extend(w.checkpoint(i + 1));
+        if !w.done() && w.stage_steps().is_multiple_of(every) {
+            out.push(w.checkpoint());
+        }
     }
     out
 }
 
+/// The checkpoints at the root and every stage start along a path.
+pub fn stage_checkpoints(spec: Arc<TaskSpec>, actions: &[Action]) -> Vec<Checkpoint> {
+    checkpoints(spec, actions, u32::MAX)
+}
+
 /// `replay(spec, actions)` from the deepest of `checkpoints` at or above the
-/// node `actions` reach. The checkpoints must lie on that path (as
-/// `stage_checkpoints` of any longer path through it gives them).
+/// node `actions` reach. The checkpoints must lie on that path, in order of
+/// depth (as `checkpoints` of any path through the node gives them).
 pub fn replay_from(checkpoints: &[Checkpoint], actions: &[Action]) -> World {
-    let c = checkpoints.iter().rev().find(|c| c.depth <= actions.len()).expect("the root is a checkpoint");
+    let i = checkpoints.partition_point(|c| c.depth <= actions.len());
+    let c = &checkpoints[i.checked_sub(1).expect("the root is a checkpoint")];
+    debug_assert!(
+        c.world.trace().iter().map(|r| &r.action).eq(&actions[c.depth - c.world.trace().len()..c.depth]),
+        "the checkpoint at depth {} is not on the path",
+        c.depth
+    );
     c.replay(&actions[c.depth..])
 }
 

@@ -1,14 +1,15 @@
 //! Determinism properties over many seeds of every scenario: live and replay
 //! agree hash for hash, a snapshot restored and continued equals the straight
-//! run, replay from a stage checkpoint equals replay from the root, the state
-//! hash is stable and tells states apart, two runs are byte-equal, and interface
+//! run, replay from checkpoints (stage starts, and every k actions into a
+//! stage) equals replay from the root at every depth, the state hash is
+//! stable and tells states apart, two runs are byte-equal, and interface
 //! randomization never changes the latent task. Action scripts mix the expert with seeded mistakes so the
 //! error paths are exercised too. A failure prints its scenario and seed.
 
 use std::sync::Arc;
 
 use magma_replay::testing::generated;
-use magma_replay::{Rng, TaskSpec, World, replay, replay_from, stage_checkpoints};
+use magma_replay::{CHECKPOINT_EVERY, Rng, TaskSpec, World, checkpoints, replay, replay_from, stage_checkpoints};
 use magma_schemas::{Action, ParamType, ScenarioId, ToolCall};
 use serde_json::{Map, Value, json};
 
@@ -117,11 +118,45 @@ fn replay_from_a_stage_checkpoint_equals_replay_from_the_root() {
             assert_eq!(cps[0].depth(), 0, "{id} seed {seed}: the root is a checkpoint");
             let stages: Vec<u32> = cps.iter().map(|c| c.stage()).collect();
             assert!(stages.windows(2).all(|w| w[0] < w[1]), "{id} seed {seed}: one checkpoint per stage {stages:?}");
+            assert!(cps.iter().all(|c| c.stage_steps() == 0), "{id} seed {seed}");
             for i in 0..actions.len() {
                 let w = replay_from(&cps, &actions[..=i]);
                 assert_eq!(w.hash(), hashes[i], "{id} seed {seed}: replay from a checkpoint to depth {}", i + 1);
             }
             assert_eq!(replay_from(&cps, &[]).hash(), World::new(spec.clone()).hash(), "{id} seed {seed}");
+        }
+    }
+}
+
+#[test]
+fn replay_from_dense_checkpoints_equals_replay_from_the_root_at_every_depth() {
+    for id in ScenarioId::ALL {
+        for seed in seeds(id) {
+            let spec = generated(id, seed, None, 20);
+            let (_, actions, hashes) = noisy_run(spec.clone(), seed);
+            for every in [1, 3, CHECKPOINT_EVERY] {
+                let cps = checkpoints(spec.clone(), &actions, every);
+                let depths: Vec<usize> = cps.iter().map(|c| c.depth()).collect();
+                assert!(depths.windows(2).all(|w| w[0] < w[1]), "{id} seed {seed}: depths {depths:?}");
+                // Each is a world the fold reached: its depth, stage and steps are those of the straight run.
+                for c in &cps {
+                    let straight = replay(spec.clone(), &actions[..c.depth()]);
+                    assert_eq!(c.restore().hash(), straight.hash(), "{id} seed {seed}: checkpoint at {}", c.depth());
+                    assert_eq!(c.restore().depth(), c.depth());
+                    assert!(c.stage_steps().is_multiple_of(every), "{id} seed {seed}: every {every}");
+                }
+                // Every stage start is among them.
+                let starts = stage_checkpoints(spec.clone(), &actions);
+                assert!(starts.iter().all(|s| depths.contains(&s.depth())), "{id} seed {seed}: every {every}");
+                for (i, h) in hashes.iter().enumerate() {
+                    let d = i + 1;
+                    let w = replay_from(&cps, &actions[..d]);
+                    assert_eq!(w.hash(), *h, "{id} seed {seed}: every {every}, depth {d}");
+                    assert_eq!(w.depth(), d, "{id} seed {seed}");
+                    let from = depths.iter().rev().find(|&&x| x <= d).unwrap();
+                    assert!(d - from < every as usize || w.done(), "{id} seed {seed}: {d} folded from {from}");
+                }
+            }
         }
     }
 }

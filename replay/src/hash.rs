@@ -16,22 +16,24 @@
 //! | `u8` .. `u128` | `0x18` .. `0x1c`, then the integer |
 //! | `f32`, `f64` | `0x20`, `0x21`, then `to_bits()` (every NaN as the one canonical NaN) |
 //! | `char` | `0x22`, then its code point as `u32` |
-//! | string, bytes | `0x23`, `0x24`, then the length as `u64` and the bytes |
+//! | string, bytes | `0x23`, `0x24`, then the length (unsigned LEB128, minimal) and the bytes |
 //! | `None`, `Some(v)` | `0x01`; `0x03` then `v` |
 //! | unit, unit struct | `0x02`, `0x35` |
 //! | newtype struct | the inner value (as serde_json does) |
 //! | sequence, tuple, tuple struct | `0x30`, `0x31`, `0x32`, the elements, `0x00` |
 //! | map | `0x33`, key then value for each entry in iteration order, `0x00` |
-//! | struct | `0x34`, field name (as a string) then value for each serialized field, `0x00` |
+//! | struct | `0x34`, the value of each field in declaration order (`0x06` for one skipped), `0x00` |
 //! | enum variant (unit, newtype, tuple, struct) | `0x40` .. `0x43`, the variant name as a string, then as above |
 //!
 //! Every value begins with a tag other than `0x00` and every container ends
 //! with `0x00`, so the encoding is prefix-free: two different serde values of
-//! one type never encode to the same bytes. Field names are included, so a
-//! field skipped by `skip_serializing_if` cannot be confused with another.
-//! Nothing depends on the platform: fixed-width little-endian integers,
-//! float bits (NaN payloads, which differ between CPUs, are canonicalized),
-//! `usize`-free lengths, and `is_human_readable` as serde_json reports it,
+//! one type never encode to the same bytes. Field names are left out (the
+//! fields of a derived struct come in a fixed order, and a field skipped by
+//! `skip_serializing_if` leaves a `0x06` in its place, so none can be taken
+//! for another); map keys, enum tags and variant names are kept. Nothing
+//! depends on the platform: fixed-width little-endian integers, float bits
+//! (NaN payloads, which differ between CPUs, are canonicalized), lengths
+//! independent of `usize`, and `is_human_readable` as serde_json reports it,
 //! so every type serializes the same way it does into the lake's JSON.
 
 use magma_schemas::StateHash;
@@ -77,10 +79,10 @@ impl Sink for Vec<u8> {
     }
 }
 
-/// Bytes buffered before they are handed to blake3 (whose per-call overhead
-/// dominates for the many small writes of an encoding). Four chunks, so
-/// blake3's SIMD paths hash several chunks at once.
-const HASH_BUF: usize = 4096;
+/// Bytes buffered before they are handed to blake3, whose per-call overhead
+/// would dominate the many small writes of an encoding (the buffer is zeroed
+/// per hash, so it is kept small).
+const HASH_BUF: usize = 512;
 
 struct HashSink {
     hasher: blake3::Hasher,
@@ -116,6 +118,7 @@ const UNIT: u8 = 0x02;
 const SOME: u8 = 0x03;
 const FALSE: u8 = 0x04;
 const TRUE: u8 = 0x05;
+const SKIPPED: u8 = 0x06;
 const I8: u8 = 0x10;
 const I16: u8 = 0x11;
 const I32: u8 = 0x12;
@@ -171,10 +174,20 @@ impl<W: Sink> Encoder<'_, W> {
         self.out.put(bytes);
     }
 
+    /// `tag`, the length as unsigned LEB128 (minimal), the bytes.
     #[inline]
     fn str(&mut self, tag: u8, s: &[u8]) {
-        self.out.put(&[tag]);
-        self.out.put(&(s.len() as u64).to_le_bytes());
+        let mut head = [0u8; 11];
+        head[0] = tag;
+        let mut n = s.len() as u64;
+        let mut i = 1;
+        while n >= 0x80 {
+            head[i] = (n as u8) | 0x80;
+            n >>= 7;
+            i += 1;
+        }
+        head[i] = n as u8;
+        self.out.put(&head[..=i]);
         self.out.put(s);
     }
 }
@@ -404,9 +417,12 @@ impl<W: Sink> SerializeMap for &mut Encoder<'_, W> {
 impl<W: Sink> SerializeStruct for &mut Encoder<'_, W> {
     type Ok = ();
     type Error = EncodeError;
-    fn serialize_field<T: Serialize + ?Sized>(&mut self, key: &'static str, value: &T) -> Res {
-        self.str(STR, key.as_bytes());
+    fn serialize_field<T: Serialize + ?Sized>(&mut self, _key: &'static str, value: &T) -> Res {
         value.serialize(&mut **self)
+    }
+    fn skip_field(&mut self, _key: &'static str) -> Res {
+        self.out.put(&[SKIPPED]);
+        Ok(())
     }
     fn end(self) -> Res {
         self.out.put(&[END]);
@@ -417,9 +433,12 @@ impl<W: Sink> SerializeStruct for &mut Encoder<'_, W> {
 impl<W: Sink> ser::SerializeStructVariant for &mut Encoder<'_, W> {
     type Ok = ();
     type Error = EncodeError;
-    fn serialize_field<T: Serialize + ?Sized>(&mut self, key: &'static str, value: &T) -> Res {
-        self.str(STR, key.as_bytes());
+    fn serialize_field<T: Serialize + ?Sized>(&mut self, _key: &'static str, value: &T) -> Res {
         value.serialize(&mut **self)
+    }
+    fn skip_field(&mut self, _key: &'static str) -> Res {
+        self.out.put(&[SKIPPED]);
+        Ok(())
     }
     fn end(self) -> Res {
         self.out.put(&[END]);
@@ -455,18 +474,19 @@ mod tests {
     #[test]
     fn the_encoding_is_pinned() {
         // Changing these bytes changes every state hash in every lake.
-        assert_eq!(encode(b"", &S { a: 7, b: None, c: Some(1) }), {
-            let mut v = vec![STRUCT, STR, 1, 0, 0, 0, 0, 0, 0, 0, b'a', U32, 7, 0, 0, 0];
-            v.extend([STR, 1, 0, 0, 0, 0, 0, 0, 0, b'c', SOME, U32, 1, 0, 0, 0, END]);
-            v
-        });
+        assert_eq!(
+            encode(b"", &S { a: 7, b: None, c: Some(1) }),
+            vec![STRUCT, U32, 7, 0, 0, 0, SKIPPED, SOME, U32, 1, 0, 0, 0, END]
+        );
+        assert_eq!(encode(b"", "ab"), vec![STR, 2, b'a', b'b']);
+        assert_eq!(encode(b"", &"x".repeat(300))[..3], [STR, 0xac, 0x02]);
         assert_eq!(encode(b"", &(true, -1i8, 'x')), vec![TUPLE, TRUE, I8, 0xff, CHAR, b'x', 0, 0, 0, END]);
         assert_eq!(encode(b"", &1.5f32), [&[F32][..], &1.5f32.to_bits().to_le_bytes()].concat());
         assert_eq!(encode(b"", &vec![Some(())]), vec![SEQ, SOME, UNIT, END]);
         // And the hash: blake3 of those bytes, truncated to 128 bits.
         let h = hash_value(b"seed", &S { a: 7, b: None, c: Some(1) });
         assert_eq!(h, hash_bytes(&encode(b"seed", &S { a: 7, b: None, c: Some(1) })));
-        assert_eq!(h.hex(), "49a161f11f1a1392d36348bce0ae519d");
+        assert_eq!(h.hex(), "9b8fca9917eca56f459c053f381565dd");
     }
 
     #[test]
@@ -483,7 +503,7 @@ mod tests {
         fn e<T: Serialize + ?Sized>(v: &T) -> Vec<u8> {
             encode(b"", v)
         }
-        // Skipped fields are told apart by name.
+        // Skipped fields keep their place.
         assert_ne!(e(&S { a: 0, b: Some(1), c: None }), e(&S { a: 0, b: None, c: Some(1) }));
         // Nested sequences are delimited.
         assert_ne!(e(&vec![vec![1u8], vec![]]), e(&vec![vec![], vec![1u8]]));

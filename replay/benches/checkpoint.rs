@@ -1,10 +1,13 @@
 //! Replay to a node at depth 18 three ways, side by side: (a) restore the
-//! stage checkpoint and fold the actions since (`replay_from`), (b) re-execute
-//! those actions live from the stage-start world held in memory (clone and
-//! step, as a collector branches), (c) fold the whole path from the task's
-//! root (`replay`). Each ends with the state hash, which replay is checked
-//! against. The paths are expert runs of generated tasks with at least 18
-//! actions, symbolic and physics scenarios in separate groups.
+//! deepest checkpoint at or above it (`replay_from` over `checkpoints` of the
+//! task's whole expert path, every stage start and every
+//! `CHECKPOINT_EVERY`-th state into a stage) and fold the actions since,
+//! (b) re-execute the node's actions live from the stage-start world held in
+//! memory (clone and step, as a collector branches), (c) fold the whole path
+//! from the task's root (`replay`). Each ends with the state hash, which
+//! replay is checked against. The paths are expert runs of generated tasks
+//! with at least 18 actions, symbolic and physics scenarios in separate
+//! groups.
 //!
 //! `cargo bench -p magma-replay --bench checkpoint -- --test` runs each
 //! variant once; `bench/run.sh` does that under callgrind, collecting only
@@ -15,7 +18,9 @@ use std::sync::Arc;
 
 use criterion::{Criterion, criterion_group, criterion_main};
 use magma_replay::testing::{generated, run_expert};
-use magma_replay::{Checkpoint, TaskSpec, World, replay, replay_from, scenario_info, stage_checkpoints};
+use magma_replay::{
+    CHECKPOINT_EVERY, Checkpoint, TaskSpec, World, checkpoints, replay, replay_from, scenario_info, stage_checkpoints,
+};
 use magma_schemas::{Action, ScenarioId};
 
 /// The depth of the node replayed.
@@ -27,6 +32,7 @@ struct Case {
     spec: Arc<TaskSpec>,
     /// The path from the root to the node.
     path: Vec<Action>,
+    /// The checkpoints of the task's whole path (the node's and beyond).
     checkpoints: Vec<Checkpoint>,
     /// The stage-start world a live collector holds, and the actions since.
     live: World,
@@ -47,16 +53,21 @@ fn cases(physics: bool) -> Vec<Case> {
                 continue;
             }
             let path = actions[..DEPTH].to_vec();
-            let checkpoints = stage_checkpoints(spec.clone(), &path);
-            let c = checkpoints.last().expect("the root is a checkpoint");
-            let live = replay(spec.clone(), &path[..c.depth()]);
-            let since = path[c.depth()..].to_vec();
+            let checkpoints = checkpoints(spec.clone(), &actions, CHECKPOINT_EVERY);
+            let stage_start = stage_checkpoints(spec.clone(), &path).last().expect("the root is a checkpoint").depth();
+            let live = replay(spec.clone(), &path[..stage_start]);
+            let since = path[stage_start..].to_vec();
             assert_eq!(replay_from(&checkpoints, &path).hash(), replay(spec.clone(), &path).hash());
             out.push(Case { spec, path, checkpoints, live, since });
             found += 1;
         }
     }
     out
+}
+
+/// The depth of the deepest checkpoint at or above `depth`.
+fn deepest(cps: &[Checkpoint], depth: usize) -> usize {
+    cps.iter().map(Checkpoint::depth).filter(|&d| d <= depth).max().expect("the root is a checkpoint")
 }
 
 #[inline(never)]
@@ -88,8 +99,10 @@ fn bench(c: &mut Criterion) {
     for physics in [false, true] {
         let cs = cases(physics);
         let since: usize = cs.iter().map(|c| c.since.len()).sum();
+        let folded: usize = cs.iter().map(|c| DEPTH - deepest(&c.checkpoints, DEPTH)).sum();
         eprintln!(
-            "replay_depth{DEPTH}/{}: {} tasks, {since} of {} actions since the stage checkpoint",
+            "replay_depth{DEPTH}/{}: {} tasks, {since} of {} actions since the stage start, {folded} since the deepest \
+             checkpoint (every {CHECKPOINT_EVERY})",
             if physics { "physics" } else { "symbolic" },
             cs.len(),
             cs.len() * DEPTH

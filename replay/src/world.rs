@@ -433,11 +433,17 @@ pub fn replay(spec: Arc<TaskSpec>, actions: &[Action]) -> World {
 
 /// Actions between checkpoints within a stage, by default: `checkpoints`
 /// snapshots every stage start and every `CHECKPOINT_EVERY`-th state into a
-/// stage. Chosen by measurement (see `benches/checkpoint.rs`, group
-/// `replay_spacing`): replay to a node costs one clone, at most
-/// `CHECKPOINT_EVERY - 1` transitions and the hash; the checkpoints of a
+/// stage. Replay to a node then costs one clone, at most
+/// `CHECKPOINT_EVERY - 1` transitions and the hash, and the checkpoints of a
 /// path of `d` actions hold about `d / CHECKPOINT_EVERY + stages` worlds.
-pub const CHECKPOINT_EVERY: u32 = 2;
+/// Chosen by measurement (`benches/spacing.rs`, instructions per node over
+/// depths 1 to 18 of expert paths): a transition costs about 24k
+/// instructions (symbolic) and millions (physics: a rapier settle), a clone
+/// plus drop about 15k (symbolic), and a world about 0.5 KiB to 1.7 KiB
+/// (physics) of canonical encoding. k = 1 gave 28k and 62k instructions per
+/// node, k = 2 35k and 1.3M, stage starts only 45k and 7.6M, for 2x and
+/// 3.4x the worlds held. Time wins: every state on the path is kept.
+pub const CHECKPOINT_EVERY: u32 = 1;
 
 /// A snapshot of a world reached by folding a path from the root, with the
 /// number of actions folded. Replay to a node below it restores the snapshot
@@ -500,7 +506,9 @@ pub fn checkpoints(spec: Arc<TaskSpec>, actions: &[Action], every: u32) -> Vec<C
             break;
         }
         w.step(a);
-        if !w.done() && w.stage_steps().is_multiple_of(every) {
+        // A closed last stage keeps its step count, so the final state is
+        // kept as any other state at that step of its stage.
+        if w.stage_steps().is_multiple_of(every) {
             out.push(w.checkpoint());
         }
     }

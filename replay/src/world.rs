@@ -398,18 +398,26 @@ impl World {
         }))
     }
 
-    /// The canonical encoding the state hash is computed from.
+    /// The canonical encoding the state hash is computed from: the task seed
+    /// (`u64`, little-endian), then the episode in the type-tagged binary
+    /// encoding of `hash.rs`.
     pub fn canonical_bytes(&self) -> Vec<u8> {
-        with_episode!(self, s, e, _S => {
-            let mut out = s.seed.to_le_bytes().to_vec();
-            out.extend(serde_json::to_vec(&**e).expect("episode serializes"));
-            out
-        })
+        with_episode!(self, s, e, _S => crate::hash::encode(&s.seed.to_le_bytes(), &**e))
     }
 
-    /// The stable 128-bit state hash: blake3 of the canonical encoding.
+    /// The stable 128-bit state hash: blake3 of the canonical encoding,
+    /// streamed into the hasher (the bytes are never materialized).
     pub fn hash(&self) -> StateHash {
-        crate::hash::hash_bytes(&self.canonical_bytes())
+        with_episode!(self, s, e, _S => crate::hash::hash_value(&s.seed.to_le_bytes(), &**e))
+    }
+
+    /// The number of actions folded from the root to reach this state: the
+    /// steps of every closed stage plus those of the active one.
+    pub fn depth(&self) -> usize {
+        with_episode!(self, _s, e, _S => {
+            let closed: usize = e.verdicts.iter().map(|v| v.steps as usize).sum();
+            closed + if e.done { 0 } else { e.stage_steps as usize }
+        })
     }
 }
 
@@ -423,11 +431,25 @@ pub fn replay(spec: Arc<TaskSpec>, actions: &[Action]) -> World {
     w
 }
 
-/// A snapshot of a world at a stage start, with the number of actions folded
-/// from the root to reach it. Replay to a node below it restores the
-/// snapshot and folds only the actions since the stage began, instead of the
-/// whole path from the root: the stage's perturbations were drawn at its
-/// start and are part of the snapshot, so the fold is exact.
+/// Actions between checkpoints within a stage, by default: `checkpoints`
+/// snapshots every stage start and every `CHECKPOINT_EVERY`-th state into a
+/// stage. Replay to a node then costs one clone, at most
+/// `CHECKPOINT_EVERY - 1` transitions and the hash, and the checkpoints of a
+/// path of `d` actions hold about `d / CHECKPOINT_EVERY + stages` worlds.
+/// Chosen by measurement (`benches/spacing.rs`, instructions per node over
+/// depths 1 to 18 of expert paths): a transition costs about 24k
+/// instructions (symbolic) and millions (physics: a rapier settle), a clone
+/// plus drop about 15k (symbolic), and a world about 0.5 KiB to 1.7 KiB
+/// (physics) of canonical encoding. k = 1 gave 28k and 62k instructions per
+/// node, k = 2 35k and 1.3M, stage starts only 45k and 7.6M, for 2x and
+/// 3.4x the worlds held. Time wins: every state on the path is kept.
+pub const CHECKPOINT_EVERY: u32 = 1;
+
+/// A snapshot of a world reached by folding a path from the root, with the
+/// number of actions folded. Replay to a node below it restores the snapshot
+/// and folds only the actions since, instead of the whole path from the
+/// root: the world is the whole state (the stage's perturbations were drawn
+/// at its start and are part of it), so the fold is exact.
 #[derive(Clone, Debug)]
 pub struct Checkpoint {
     world: World,
@@ -442,6 +464,11 @@ impl Checkpoint {
 
     pub fn stage(&self) -> u32 {
         self.world.stage()
+    }
+
+    /// Steps into its stage (0 at a stage start).
+    pub fn stage_steps(&self) -> u32 {
+        self.world.stage_steps()
     }
 
     /// The world at the checkpoint.
@@ -460,32 +487,110 @@ impl Checkpoint {
 }
 
 impl World {
-    /// A checkpoint of this state, reached by `depth` actions from the root;
-    /// `None` unless it is the start of a stage.
-    pub fn checkpoint(&self, depth: usize) -> Option<Checkpoint> {
-        (!self.done() && self.stage_steps() == 0).then(|| Checkpoint { world: self.clone(), depth })
+    /// A checkpoint of this state; its depth is the world's own
+    /// (`World::depth`), so it is where the fold that built the world got to.
+    pub fn checkpoint(&self) -> Checkpoint {
+        Checkpoint { world: self.clone(), depth: self.depth() }
     }
 }
 
-/// The checkpoints along a path: the root and every stage start reached by
-/// folding `actions`, in order of depth.
-pub fn stage_checkpoints(spec: Arc<TaskSpec>, actions: &[Action]) -> Vec<Checkpoint> {
+/// The checkpoints along a path: the root, every stage start, and every
+/// `every`-th state into a stage reached by folding `actions`, in order of
+/// depth. `every = u32::MAX` keeps stage starts only (`stage_checkpoints`).
+pub fn checkpoints(spec: Arc<TaskSpec>, actions: &[Action], every: u32) -> Vec<Checkpoint> {
+    assert!(every >= 1, "checkpoints every 0 actions");
     let mut w = World::new(spec);
-    let mut out: Vec<Checkpoint> = w.checkpoint(0).into_iter().collect();
-    for (i, a) in actions.iter().enumerate() {
+    let mut out = vec![w.checkpoint()];
+    for a in actions {
         if w.done() {
             break;
         }
         w.step(a);
-        out.extend(w.checkpoint(i + 1));
+        // A closed last stage keeps its step count, so the final state is
+        // kept as any other state at that step of its stage.
+        if w.stage_steps().is_multiple_of(every) {
+            out.push(w.checkpoint());
+        }
     }
     out
 }
 
+/// The checkpoints at the root and every stage start along a path.
+pub fn stage_checkpoints(spec: Arc<TaskSpec>, actions: &[Action]) -> Vec<Checkpoint> {
+    checkpoints(spec, actions, u32::MAX)
+}
+
 /// `replay(spec, actions)` from the deepest of `checkpoints` at or above the
-/// node `actions` reach. The checkpoints must lie on that path (as
-/// `stage_checkpoints` of any longer path through it gives them).
+/// node `actions` reach. The checkpoints must lie on that path, in order of
+/// depth (as `checkpoints` of any path through the node gives them).
 pub fn replay_from(checkpoints: &[Checkpoint], actions: &[Action]) -> World {
-    let c = checkpoints.iter().rev().find(|c| c.depth <= actions.len()).expect("the root is a checkpoint");
+    let i = checkpoints.partition_point(|c| c.depth <= actions.len());
+    let c = &checkpoints[i.checked_sub(1).expect("the root is a checkpoint")];
+    debug_assert!(
+        c.world.trace().iter().map(|r| &r.action).eq(&actions[c.depth - c.world.trace().len()..c.depth]),
+        "the checkpoint at depth {} is not on the path",
+        c.depth
+    );
     c.replay(&actions[c.depth..])
+}
+
+#[cfg(test)]
+mod tests {
+    use std::collections::BTreeMap;
+
+    use magma_schemas::ScenarioId;
+
+    use super::*;
+    use crate::testing::{generated, run_expert};
+
+    /// The episode as the state hash saw it before the binary encoding.
+    fn json_bytes(w: &World) -> Vec<u8> {
+        with_episode!(w, s, e, _S => {
+            let mut out = s.seed.to_le_bytes().to_vec();
+            out.extend(serde_json::to_vec(&**e).unwrap());
+            out
+        })
+    }
+
+    #[test]
+    fn the_hash_is_a_function_of_exactly_the_json_state() {
+        // Over every state of expert runs (and of the same runs with a
+        // different first stage), two states have equal binary encodings
+        // exactly when their JSON encodings are equal.
+        let mut json_of: BTreeMap<Vec<u8>, Vec<u8>> = BTreeMap::new();
+        let mut bin_of: BTreeMap<Vec<u8>, Vec<u8>> = BTreeMap::new();
+        for id in ScenarioId::ALL {
+            for seed in 0..3 {
+                let spec = generated(id, seed, None, 20);
+                let (_, actions, _) = run_expert(spec.clone());
+                let mut w = World::new(spec.clone());
+                let mut states = vec![w.clone()];
+                for a in &actions {
+                    w.step(a);
+                    states.push(w.clone());
+                    // And a replay of the same state.
+                    states.push(replay(spec.clone(), &actions[..w.depth()]));
+                }
+                for s in states {
+                    let (j, b) = (json_bytes(&s), s.canonical_bytes());
+                    assert_eq!(s.hash(), crate::hash::hash_bytes(&b));
+                    assert_eq!(json_of.entry(b.clone()).or_insert_with(|| j.clone()), &j, "{id} seed {seed}");
+                    assert_eq!(bin_of.entry(j).or_insert(b.clone()), &b, "{id} seed {seed}");
+                }
+            }
+        }
+        assert!(json_of.len() > 100, "{} states", json_of.len());
+    }
+
+    #[test]
+    fn depth_counts_the_actions_folded() {
+        for id in ScenarioId::ALL {
+            let spec = generated(id, 0, None, 20);
+            let (end, actions, _) = run_expert(spec.clone());
+            assert_eq!(end.depth(), actions.len(), "{id}");
+            for d in 0..actions.len() {
+                assert_eq!(replay(spec.clone(), &actions[..d]).depth(), d, "{id}");
+            }
+        }
+    }
 }

@@ -10,12 +10,11 @@ use std::io::BufWriter;
 use std::path::PathBuf;
 
 use magma_schemas::events::{Event, EventKind};
-use magma_schemas::tables::{Cell, row};
 
 use crate::error::{Error, IoContext, Result};
 use crate::lake::{Commit, CommitFile, Lake, TMP_PREFIX, file_digest};
 use crate::mcap_log::McapLog;
-use crate::parquet_out::write_table;
+use crate::parquet_out::{TableBuilder, write_table};
 
 /// Where events go.
 pub trait EventSink {
@@ -50,8 +49,11 @@ pub struct BatchWriter<'a> {
     mcap: McapLog<BufWriter<fs::File>>,
     mcap_tmp: PathBuf,
     mcap_final: PathBuf,
-    rows: BTreeMap<EventKind, Vec<Vec<Cell>>>,
+    rows: Tables,
 }
+
+/// The buffered rows of a batch, one table per event kind.
+pub type Tables = BTreeMap<EventKind, TableBuilder>;
 
 impl<'a> BatchWriter<'a> {
     pub fn begin(lake: &'a Lake, run: &str, batch: &str, tasks: Vec<u32>) -> Result<BatchWriter<'a>> {
@@ -84,7 +86,7 @@ impl<'a> BatchWriter<'a> {
         fs::rename(&mcap_tmp, &mcap_final).at(&mcap_final)?;
         let (bytes, digest) = file_digest(&mcap_final)?;
         let mut files = vec![CommitFile { path: lake.rel(&mcap_final), records: messages, bytes, blake3: digest }];
-        files.extend(write_tables(lake, &run, &batch, &rows)?);
+        files.extend(write_tables(lake, &run, &batch, rows)?);
         let commit = Commit { batch, tasks, files };
         lake.commit(&run, &commit)?;
         Ok(commit)
@@ -95,29 +97,29 @@ impl EventSink for BatchWriter<'_> {
     fn emit(&mut self, log_time: u64, event: &Event) -> Result<()> {
         debug_assert_eq!(event.run(), self.run, "event of another run in batch {}", self.batch);
         self.mcap.write(log_time, event).map_err(|e| Error::corrupt(&self.mcap_tmp, e))?;
-        self.rows.entry(event.kind()).or_default().push(row(event, log_time));
+        push(&mut self.rows, event, log_time);
         Ok(())
     }
 }
 
+fn push(tables: &mut Tables, event: &Event, log_time: u64) {
+    let kind = event.kind();
+    tables.entry(kind).or_insert_with(|| TableBuilder::new(kind)).push(event, log_time);
+}
+
 /// Writes one Parquet file per non-empty table of a batch, through a
 /// temporary name; returns their commit entries.
-pub fn write_tables(
-    lake: &Lake,
-    run: &str,
-    batch: &str,
-    rows: &BTreeMap<EventKind, Vec<Vec<Cell>>>,
-) -> Result<Vec<CommitFile>> {
+pub fn write_tables(lake: &Lake, run: &str, batch: &str, tables: Tables) -> Result<Vec<CommitFile>> {
     let mut files = Vec::new();
-    for (kind, rows) in rows {
-        if rows.is_empty() {
+    for (kind, table) in tables {
+        if table.is_empty() {
             continue;
         }
         let dir = lake.table_dir(kind.table(), run);
         fs::create_dir_all(&dir).at(&dir)?;
         let fin = dir.join(format!("{batch}.parquet"));
         let tmp = dir.join(format!("{TMP_PREFIX}{batch}.parquet"));
-        let n = write_table(&tmp, *kind, rows)?;
+        let n = write_table(&tmp, table)?;
         fs::rename(&tmp, &fin).at(&fin)?;
         let (bytes, digest) = file_digest(&fin)?;
         files.push(CommitFile { path: lake.rel(&fin), records: n, bytes, blake3: digest });
@@ -126,10 +128,10 @@ pub fn write_tables(
 }
 
 /// Groups events into table rows, as a batch writer would.
-pub fn rows_of(events: &[(u64, Event)]) -> BTreeMap<EventKind, Vec<Vec<Cell>>> {
-    let mut rows: BTreeMap<EventKind, Vec<Vec<Cell>>> = BTreeMap::new();
+pub fn rows_of(events: &[(u64, Event)]) -> Tables {
+    let mut tables = Tables::new();
     for (t, e) in events {
-        rows.entry(e.kind()).or_default().push(row(e, *t));
+        push(&mut tables, e, *t);
     }
-    rows
+    tables
 }

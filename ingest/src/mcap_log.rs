@@ -36,6 +36,17 @@ pub struct McapLog<W: Write + Seek> {
     channels: BTreeMap<EventKind, u16>,
     sequence: u32,
     messages: u64,
+    /// The encoding buffer, reused from message to message.
+    buf: Vec<u8>,
+}
+
+/// The channels' JSON schemas, encoded once per process (schemars is not
+/// cheap, and every batch file registers all of them).
+fn schemas() -> &'static [Vec<u8>] {
+    static SCHEMAS: std::sync::OnceLock<Vec<Vec<u8>>> = std::sync::OnceLock::new();
+    SCHEMAS.get_or_init(|| {
+        EventKind::ALL.into_iter().map(|k| serde_json::to_vec(&k.json_schema()).expect("schema")).collect()
+    })
 }
 
 impl McapLog<BufWriter<File>> {
@@ -52,17 +63,21 @@ impl<W: Write + Seek> McapLog<W> {
         let mut channels = BTreeMap::new();
         let meta: BTreeMap<String, String> =
             [("events_version".to_string(), EVENTS_VERSION.to_string())].into_iter().collect();
-        for k in EventKind::ALL {
-            let schema = serde_json::to_vec(&k.json_schema()).expect("schema");
-            let sid = writer.add_schema(k.name(), "jsonschema", &schema)?;
+        for (k, schema) in EventKind::ALL.into_iter().zip(schemas()) {
+            let sid = writer.add_schema(k.name(), "jsonschema", schema)?;
             let cid = writer.add_channel(sid, &k.topic(), "json", &meta)?;
             channels.insert(k, cid);
         }
-        Ok(McapLog { writer, channels, sequence: 0, messages: 0 })
+        Ok(McapLog { writer, channels, sequence: 0, messages: 0, buf: Vec::new() })
     }
 
     pub fn write(&mut self, log_time: u64, event: &Event) -> mcap::McapResult<()> {
-        self.write_encoded(event.kind(), log_time, &event.to_message())
+        let mut buf = std::mem::take(&mut self.buf);
+        buf.clear();
+        event.write_message(&mut buf);
+        let r = self.write_encoded(event.kind(), log_time, &buf);
+        self.buf = buf;
+        r
     }
 
     /// Writes an already encoded message body of channel `kind`.

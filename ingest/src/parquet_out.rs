@@ -12,8 +12,8 @@ use arrow::array::{
     TimestampMicrosecondBuilder,
 };
 use arrow::datatypes::{DataType, Schema, TimeUnit};
-use magma_schemas::events::{EVENTS_VERSION, EventKind};
-use magma_schemas::tables::{Cell, schema};
+use magma_schemas::events::{EVENTS_VERSION, Event, EventKind};
+use magma_schemas::tables::{Cell, RowSink, schema, write_row};
 use parquet::arrow::ArrowWriter;
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use parquet::basic::{Compression, ZstdLevel};
@@ -44,33 +44,17 @@ enum Builder {
 }
 
 impl Builder {
-    fn new(ty: &DataType, n: usize) -> Builder {
+    fn new(ty: &DataType) -> Builder {
         match ty {
-            DataType::Utf8 => Builder::Str(StringBuilder::with_capacity(n, n * 16)),
-            DataType::Int64 => Builder::I64(Int64Builder::with_capacity(n)),
-            DataType::Int32 => Builder::I32(Int32Builder::with_capacity(n)),
-            DataType::Float64 => Builder::F64(Float64Builder::with_capacity(n)),
-            DataType::Boolean => Builder::Bool(BooleanBuilder::with_capacity(n)),
+            DataType::Utf8 => Builder::Str(StringBuilder::new()),
+            DataType::Int64 => Builder::I64(Int64Builder::new()),
+            DataType::Int32 => Builder::I32(Int32Builder::new()),
+            DataType::Float64 => Builder::F64(Float64Builder::new()),
+            DataType::Boolean => Builder::Bool(BooleanBuilder::new()),
             DataType::Timestamp(TimeUnit::Microsecond, tz) => {
-                Builder::Ts(TimestampMicrosecondBuilder::with_capacity(n).with_timezone_opt(tz.clone()))
+                Builder::Ts(TimestampMicrosecondBuilder::new().with_timezone_opt(tz.clone()))
             }
             other => unreachable!("no builder for {other}"),
-        }
-    }
-
-    fn push(&mut self, c: &Cell, column: &str) {
-        match (self, c) {
-            (Builder::Str(b), Cell::Str(s)) => b.append_value(s),
-            (Builder::Str(b), Cell::Null) => b.append_null(),
-            (Builder::I64(b), Cell::I64(x)) => b.append_value(*x),
-            (Builder::I64(b), Cell::Null) => b.append_null(),
-            (Builder::I32(b), Cell::I32(x)) => b.append_value(*x),
-            (Builder::I32(b), Cell::Null) => b.append_null(),
-            (Builder::F64(b), Cell::F64(x)) => b.append_value(*x),
-            (Builder::Bool(b), Cell::Bool(x)) => b.append_value(*x),
-            (Builder::Bool(b), Cell::Null) => b.append_null(),
-            (Builder::Ts(b), Cell::Ts(x)) => b.append_value(*x),
-            (_, c) => unreachable!("cell {c:?} does not fit column {column}"),
         }
     }
 
@@ -86,37 +70,176 @@ impl Builder {
     }
 }
 
-/// Rows of one table, in the order they will be written.
-pub fn record_batch(kind: EventKind, rows: &[Vec<Cell>]) -> RecordBatch {
-    let schema: Arc<Schema> = schema(kind);
-    let mut builders: Vec<Builder> = schema.fields().iter().map(|f| Builder::new(f.data_type(), rows.len())).collect();
-    for r in rows {
-        assert_eq!(
-            r.len(),
-            builders.len(),
-            "{} row has {} cells for {} columns",
-            kind.table(),
-            r.len(),
-            builders.len()
-        );
-        for ((b, c), f) in builders.iter_mut().zip(r).zip(schema.fields()) {
-            b.push(c, f.name());
-        }
-    }
-    let cols: Vec<ArrayRef> = builders.into_iter().map(Builder::finish).collect();
-    RecordBatch::try_new(schema, cols).expect("columns match the schema")
+/// The rows of one table being buffered: events are appended straight to
+/// Arrow column builders through `tables::write_row`, so a buffered row
+/// costs no allocation of its own.
+pub struct TableBuilder {
+    kind: EventKind,
+    schema: Arc<Schema>,
+    columns: Vec<Builder>,
+    /// The column the next cell goes to.
+    at: usize,
+    rows: usize,
+    /// Scratch for cells rendered as text (canonical JSON).
+    text: Vec<u8>,
 }
 
-/// Writes `rows` of `kind` to `path`; returns the row count.
-pub fn write_table(path: &Path, kind: EventKind, rows: &[Vec<Cell>]) -> Result<u64> {
+impl TableBuilder {
+    pub fn new(kind: EventKind) -> TableBuilder {
+        let schema = schema(kind);
+        let columns = schema.fields().iter().map(|f| Builder::new(f.data_type())).collect();
+        TableBuilder { kind, schema, columns, at: 0, rows: 0, text: Vec::new() }
+    }
+
+    /// Appends the row of `event`, which must be of this table's kind.
+    pub fn push(&mut self, event: &Event, log_time: u64) {
+        debug_assert_eq!(event.kind(), self.kind);
+        self.at = 0;
+        write_row(event, log_time, self);
+        assert_eq!(
+            self.at,
+            self.columns.len(),
+            "{} row has {} cells for {} columns",
+            self.kind.table(),
+            self.at,
+            self.columns.len()
+        );
+        self.rows += 1;
+    }
+
+    /// Appends a row given as cells.
+    pub fn push_cells(&mut self, cells: &[Cell]) {
+        self.at = 0;
+        for c in cells {
+            match c {
+                Cell::Str(s) => self.str(s),
+                Cell::I64(x) => self.i64(*x),
+                Cell::I32(x) => self.i32(*x),
+                Cell::F64(x) => self.f64(*x),
+                Cell::Bool(x) => self.bool(*x),
+                Cell::Ts(x) => self.ts(*x),
+                Cell::Null => self.null(),
+            }
+        }
+        assert_eq!(
+            self.at,
+            self.columns.len(),
+            "{} row has {} cells for {} columns",
+            self.kind.table(),
+            self.at,
+            self.columns.len()
+        );
+        self.rows += 1;
+    }
+
+    pub fn kind(&self) -> EventKind {
+        self.kind
+    }
+
+    pub fn len(&self) -> usize {
+        self.rows
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.rows == 0
+    }
+
+    pub fn finish(self) -> RecordBatch {
+        let cols: Vec<ArrayRef> = self.columns.into_iter().map(Builder::finish).collect();
+        RecordBatch::try_new(self.schema, cols).expect("columns match the schema")
+    }
+
+    /// The builder of the next cell.
+    fn next(&mut self) -> &mut Builder {
+        let at = self.at;
+        self.at += 1;
+        match self.columns.get_mut(at) {
+            Some(b) => b,
+            None => panic!("{} row has more cells than its {} columns", self.kind.table(), at),
+        }
+    }
+
+    fn mismatch(&self, cell: &str) -> ! {
+        let column = self.schema.field(self.at - 1).name();
+        unreachable!("{cell} cell does not fit column {column} of {}", self.kind.table())
+    }
+}
+
+impl RowSink for TableBuilder {
+    fn str(&mut self, s: &str) {
+        match self.next() {
+            Builder::Str(b) => b.append_value(s),
+            _ => self.mismatch("string"),
+        }
+    }
+    fn null(&mut self) {
+        match self.next() {
+            Builder::Str(b) => b.append_null(),
+            Builder::I64(b) => b.append_null(),
+            Builder::I32(b) => b.append_null(),
+            Builder::Bool(b) => b.append_null(),
+            _ => self.mismatch("null"),
+        }
+    }
+    fn i64(&mut self, x: i64) {
+        match self.next() {
+            Builder::I64(b) => b.append_value(x),
+            _ => self.mismatch("i64"),
+        }
+    }
+    fn i32(&mut self, x: i32) {
+        match self.next() {
+            Builder::I32(b) => b.append_value(x),
+            _ => self.mismatch("i32"),
+        }
+    }
+    fn f64(&mut self, x: f64) {
+        match self.next() {
+            Builder::F64(b) => b.append_value(x),
+            _ => self.mismatch("f64"),
+        }
+    }
+    fn bool(&mut self, x: bool) {
+        match self.next() {
+            Builder::Bool(b) => b.append_value(x),
+            _ => self.mismatch("bool"),
+        }
+    }
+    fn ts(&mut self, x: i64) {
+        match self.next() {
+            Builder::Ts(b) => b.append_value(x),
+            _ => self.mismatch("timestamp"),
+        }
+    }
+    fn text(&mut self, write: impl FnOnce(&mut Vec<u8>)) {
+        let mut text = std::mem::take(&mut self.text);
+        text.clear();
+        write(&mut text);
+        self.str(std::str::from_utf8(&text).expect("cells are UTF-8"));
+        self.text = text;
+    }
+}
+
+/// Rows of one table, in the order they will be written.
+pub fn record_batch(kind: EventKind, rows: &[Vec<Cell>]) -> RecordBatch {
+    let mut t = TableBuilder::new(kind);
+    for r in rows {
+        t.push_cells(r);
+    }
+    t.finish()
+}
+
+/// Writes the rows of `table` to `path`; returns the row count.
+pub fn write_table(path: &Path, table: TableBuilder) -> Result<u64> {
     let f = File::create(path).at(path)?;
-    let batch = record_batch(kind, rows);
+    let n = table.len() as u64;
+    let batch = table.finish();
     let mut w =
         ArrowWriter::try_new(f, batch.schema(), Some(writer_properties())).map_err(|e| Error::corrupt(path, e))?;
     w.write(&batch).map_err(|e| Error::corrupt(path, e))?;
     let f = w.into_inner().map_err(|e| Error::corrupt(path, e))?;
     f.sync_all().at(path)?;
-    Ok(rows.len() as u64)
+    Ok(n)
 }
 
 /// Reads a whole Parquet file: its schema and all rows as record batches.

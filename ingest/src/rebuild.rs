@@ -28,7 +28,7 @@ pub fn rebuild(lake: &Lake, run: &str) -> Result<Rebuilt> {
             .filter(|f| f.path.ends_with(".parquet"))
             .map(|f| (f.path.clone(), fs::read(lake.abs(&f.path)).ok()))
             .collect();
-        let files = write_tables(lake, run, &c.batch, &rows_of(&events))?;
+        let files = write_tables(lake, run, &c.batch, rows_of(&events))?;
         for f in &files {
             out.files += 1;
             let now = fs::read(lake.abs(&f.path)).at(&lake.abs(&f.path))?;

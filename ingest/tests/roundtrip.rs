@@ -4,7 +4,7 @@
 use std::collections::BTreeMap;
 
 use magma_ingest::mcap_log::{McapLog, read_all, read_time_range, recover};
-use magma_ingest::parquet_out::{cells_of, read_table, write_table};
+use magma_ingest::parquet_out::{TableBuilder, cells_of, read_table, write_table};
 use magma_schemas::events::*;
 use magma_schemas::tables::{row, schema};
 use magma_schemas::{Action, FailureClass, Feedback};
@@ -194,8 +194,12 @@ fn mcap_round_trip() {
 fn parquet_round_trip() {
     for (i, e) in samples().iter().enumerate() {
         let path = tmp(&format!("rt-{i}.parquet"));
+        // The writer's column builders and the cells of `row` are two sinks
+        // of one `write_row`: what is read back must be the cells.
         let r = row(e, log_time(2, i as u64));
-        write_table(&path, e.kind(), std::slice::from_ref(&r)).unwrap();
+        let mut t = TableBuilder::new(e.kind());
+        t.push(e, log_time(2, i as u64));
+        write_table(&path, t).unwrap();
         let (sch, batches) = read_table(&path).unwrap();
         assert_eq!(sch.fields(), schema(e.kind()).fields(), "{:?}", e.kind());
         let cells: Vec<_> = batches.iter().flat_map(cells_of).collect();

@@ -41,40 +41,44 @@ pub fn canonical_json(v: &Value) -> String {
     // JSON-valued cell through here, and per-level strings and joins were
     // most of the cost of logging (see BENCHMARKS.md).
     let mut out = Vec::new();
-    write_canonical(v, &mut out);
+    write_canonical_json(v, &mut out);
     String::from_utf8(out).expect("serde_json writes UTF-8")
 }
 
-fn write_canonical(v: &Value, out: &mut Vec<u8>) {
+/// Appends the text of `canonical_json(v)` to `out`.
+pub fn write_canonical_json(v: &Value, out: &mut Vec<u8>) {
     match v {
-        Value::Object(m) => {
-            // Keys are unique, so sorting by key alone is the order of
-            // `canonical_object`.
-            let mut entries: Vec<(&String, &Value)> = m.iter().collect();
-            entries.sort_unstable_by(|a, b| a.0.cmp(b.0));
-            out.push(b'{');
-            for (i, (k, v)) in entries.into_iter().enumerate() {
-                if i > 0 {
-                    out.push(b',');
-                }
-                serde_json::to_writer(&mut *out, k).expect("a string serializes");
-                out.push(b':');
-                write_canonical(v, out);
-            }
-            out.push(b'}');
-        }
+        Value::Object(m) => write_canonical_object(m, out),
         Value::Array(a) => {
             out.push(b'[');
             for (i, x) in a.iter().enumerate() {
                 if i > 0 {
                     out.push(b',');
                 }
-                write_canonical(x, out);
+                write_canonical_json(x, out);
             }
             out.push(b']');
         }
         scalar => serde_json::to_writer(&mut *out, scalar).expect("a scalar serializes"),
     }
+}
+
+/// Appends the text of `canonical_json(&Value::Object(m.clone()))` to `out`.
+pub fn write_canonical_object(m: &Map<String, Value>, out: &mut Vec<u8>) {
+    // Keys are unique, so sorting by key alone is the order of
+    // `canonical_object`.
+    let mut entries: Vec<(&String, &Value)> = m.iter().collect();
+    entries.sort_unstable_by(|a, b| a.0.cmp(b.0));
+    out.push(b'{');
+    for (i, (k, v)) in entries.into_iter().enumerate() {
+        if i > 0 {
+            out.push(b',');
+        }
+        serde_json::to_writer(&mut *out, k).expect("a string serializes");
+        out.push(b':');
+        write_canonical_json(v, out);
+    }
+    out.push(b'}');
 }
 
 /// One policy turn. Text-only turns (answers, refusals, clarifications) are
@@ -125,6 +129,18 @@ pub enum FeedbackStatus {
     Error,
     /// The skill ran but reported nothing (a "missing feedback" perturbation).
     Silent,
+}
+
+impl FeedbackStatus {
+    /// The serde name (snake_case).
+    pub fn name(self) -> &'static str {
+        match self {
+            FeedbackStatus::Ok => "ok",
+            FeedbackStatus::Failed => "failed",
+            FeedbackStatus::Error => "error",
+            FeedbackStatus::Silent => "silent",
+        }
+    }
 }
 
 /// Tool feedback `q in E`: the outcome class, a machine-readable code and the
@@ -235,6 +251,14 @@ mod tests {
             (json!(-3), "-3"),
         ] {
             assert_eq!(canonical_json(&v), want);
+        }
+    }
+
+    #[test]
+    fn feedback_status_names_are_the_serde_names() {
+        use super::FeedbackStatus::*;
+        for s in [Ok, Failed, Error, Silent] {
+            assert_eq!(serde_json::to_value(s).unwrap(), serde_json::Value::from(s.name()));
         }
     }
 }

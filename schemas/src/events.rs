@@ -391,16 +391,25 @@ impl Event {
 
     /// The message body: the event's fields as JSON, without the tag.
     pub fn to_message(&self) -> Vec<u8> {
+        let mut out = Vec::new();
+        self.write_message(&mut out);
+        out
+    }
+
+    /// Appends the message body (`to_message`) to `out`, so that a writer
+    /// can encode every event into one reused buffer.
+    pub fn write_message(&self, out: &mut Vec<u8>) {
+        let w = &mut *out;
         match self {
-            Event::RunStarted(e) => serde_json::to_vec(e),
-            Event::TaskStarted(e) => serde_json::to_vec(e),
-            Event::StageStarted(e) => serde_json::to_vec(e),
-            Event::Node(e) => serde_json::to_vec(e),
-            Event::Transition(e) => serde_json::to_vec(e),
-            Event::ModelCall(e) => serde_json::to_vec(e),
-            Event::Intervention(e) => serde_json::to_vec(e),
-            Event::Rollout(e) => serde_json::to_vec(e),
-            Event::RolloutEdge(e) => serde_json::to_vec(e),
+            Event::RunStarted(e) => serde_json::to_writer(w, e),
+            Event::TaskStarted(e) => serde_json::to_writer(w, e),
+            Event::StageStarted(e) => serde_json::to_writer(w, e),
+            Event::Node(e) => serde_json::to_writer(w, e),
+            Event::Transition(e) => serde_json::to_writer(w, e),
+            Event::ModelCall(e) => serde_json::to_writer(w, e),
+            Event::Intervention(e) => serde_json::to_writer(w, e),
+            Event::Rollout(e) => serde_json::to_writer(w, e),
+            Event::RolloutEdge(e) => serde_json::to_writer(w, e),
         }
         .expect("events serialize")
     }

@@ -10,7 +10,7 @@ use std::sync::Arc;
 use arrow_schema::{DataType, Field, Schema, TimeUnit};
 use serde_json::Value;
 
-use crate::canonical_json;
+use crate::action::{write_canonical_json, write_canonical_object};
 use crate::events::{Event, EventKind};
 
 /// One cell of a row, typed as its column.
@@ -26,18 +26,79 @@ pub enum Cell {
     Null,
 }
 
-impl Cell {
-    fn opt_str(v: Option<impl Into<String>>) -> Cell {
-        v.map_or(Cell::Null, |s| Cell::Str(s.into()))
+/// Where the cells of a row go, left to right in the column order of
+/// `schema(kind)`. [`write_row`] is the one definition of what each event
+/// becomes; `Vec<Cell>` collects it as values (tests, readers) and the lake
+/// writer appends it straight to its Arrow column builders, so no cell is
+/// allocated on the way.
+pub trait RowSink {
+    fn str(&mut self, s: &str);
+    fn null(&mut self);
+    fn i64(&mut self, x: i64);
+    fn i32(&mut self, x: i32);
+    fn f64(&mut self, x: f64);
+    fn bool(&mut self, x: bool);
+    /// Microseconds since the Unix epoch.
+    fn ts(&mut self, x: i64);
+    /// A string cell whose UTF-8 text `write` appends to the buffer it is given.
+    fn text(&mut self, write: impl FnOnce(&mut Vec<u8>));
+
+    fn opt_str(&mut self, s: Option<&str>) {
+        match s {
+            Some(s) => self.str(s),
+            None => self.null(),
+        }
     }
-    fn opt_i64(v: Option<u64>) -> Cell {
-        v.map_or(Cell::Null, |x| Cell::I64(x as i64))
+    fn opt_i64(&mut self, x: Option<u64>) {
+        match x {
+            Some(x) => self.i64(x as i64),
+            None => self.null(),
+        }
     }
-    fn opt_i32(v: Option<u32>) -> Cell {
-        v.map_or(Cell::Null, |x| Cell::I32(x as i32))
+    fn opt_i32(&mut self, x: Option<u32>) {
+        match x {
+            Some(x) => self.i32(x as i32),
+            None => self.null(),
+        }
     }
-    fn json(v: &Value) -> Cell {
-        Cell::Str(canonical_json(v))
+    fn opt_bool(&mut self, x: Option<bool>) {
+        match x {
+            Some(x) => self.bool(x),
+            None => self.null(),
+        }
+    }
+    /// A JSON-valued cell: the canonical text of `v` (keys sorted at every level).
+    fn json(&mut self, v: &Value) {
+        self.text(|out| write_canonical_json(v, out))
+    }
+}
+
+impl RowSink for Vec<Cell> {
+    fn str(&mut self, s: &str) {
+        self.push(Cell::Str(s.to_string()))
+    }
+    fn null(&mut self) {
+        self.push(Cell::Null)
+    }
+    fn i64(&mut self, x: i64) {
+        self.push(Cell::I64(x))
+    }
+    fn i32(&mut self, x: i32) {
+        self.push(Cell::I32(x))
+    }
+    fn f64(&mut self, x: f64) {
+        self.push(Cell::F64(x))
+    }
+    fn bool(&mut self, x: bool) {
+        self.push(Cell::Bool(x))
+    }
+    fn ts(&mut self, x: i64) {
+        self.push(Cell::Ts(x))
+    }
+    fn text(&mut self, write: impl FnOnce(&mut Vec<u8>)) {
+        let mut buf = Vec::new();
+        write(&mut buf);
+        self.push(Cell::Str(String::from_utf8(buf).expect("cells are UTF-8")))
     }
 }
 
@@ -163,144 +224,147 @@ pub fn schema(kind: EventKind) -> Arc<Schema> {
     Arc::new(Schema::new(fields))
 }
 
-fn class(c: Option<crate::FailureClass>) -> Cell {
-    Cell::opt_str(c.map(|c| c.name()))
+fn class(c: Option<crate::FailureClass>) -> Option<&'static str> {
+    c.map(|c| c.name())
 }
 
 /// The row of `event`, in the column order of `schema(event.kind())`.
 pub fn row(event: &Event, log_time_ns: u64) -> Vec<Cell> {
     let mut r = Vec::with_capacity(24);
+    write_row(event, log_time_ns, &mut r);
+    r
+}
+
+/// Writes the row of `event` into `out`, in the column order of
+/// `schema(event.kind())`.
+pub fn write_row(event: &Event, log_time_ns: u64, out: &mut impl RowSink) {
     match event {
         Event::RunStarted(e) => {
-            r.extend([
-                Cell::I32(e.format as i32),
-                Cell::Str(e.collector.clone()),
-                Cell::I64(e.seed as i64),
-                Cell::Str(e.policy.clone()),
-                Cell::Str(e.coach.clone()),
-                Cell::I32(e.tasks as i32),
-                Cell::json(&e.config),
-                Cell::json(&serde_json::to_value(&e.versions).expect("map")),
-            ]);
+            out.i32(e.format as i32);
+            out.str(&e.collector);
+            out.i64(e.seed as i64);
+            out.str(&e.policy);
+            out.str(&e.coach);
+            out.i32(e.tasks as i32);
+            out.json(&e.config);
+            out.json(&serde_json::to_value(&e.versions).expect("map"));
         }
-        Event::TaskStarted(e) => r.extend([
-            Cell::I32(e.task as i32),
-            Cell::Str(e.scenario.clone()),
-            Cell::Str(e.block.clone()),
-            Cell::I64(e.seed as i64),
-            Cell::I32(e.stages as i32),
-            Cell::json(&e.spec),
-        ]),
-        Event::StageStarted(e) => r.extend([
-            Cell::I32(e.task as i32),
-            Cell::I32(e.stage as i32),
-            Cell::I64(e.node as i64),
-            Cell::I64(e.stage_seed as i64),
-            Cell::I32(e.steps_min as i32),
-            Cell::I32(e.steps_budget as i32),
-            Cell::Str(e.instruction.clone()),
-            Cell::json(&e.perturbations),
-            Cell::I32(e.perturbations.as_array().map_or(0, |a| a.len()) as i32),
-        ]),
-        Event::Node(e) => r.extend([
-            Cell::I32(e.task as i32),
-            Cell::I64(e.node as i64),
-            Cell::opt_i64(e.parent),
-            Cell::I32(e.stage as i32),
-            Cell::I32(e.depth as i32),
-            Cell::Str(e.state_hash.clone()),
-            Cell::Str(e.origin.name().into()),
-        ]),
+        Event::TaskStarted(e) => {
+            out.i32(e.task as i32);
+            out.str(&e.scenario);
+            out.str(&e.block);
+            out.i64(e.seed as i64);
+            out.i32(e.stages as i32);
+            out.json(&e.spec);
+        }
+        Event::StageStarted(e) => {
+            out.i32(e.task as i32);
+            out.i32(e.stage as i32);
+            out.i64(e.node as i64);
+            out.i64(e.stage_seed as i64);
+            out.i32(e.steps_min as i32);
+            out.i32(e.steps_budget as i32);
+            out.str(&e.instruction);
+            out.json(&e.perturbations);
+            out.i32(e.perturbations.as_array().map_or(0, |a| a.len()) as i32);
+        }
+        Event::Node(e) => {
+            out.i32(e.task as i32);
+            out.i64(e.node as i64);
+            out.opt_i64(e.parent);
+            out.i32(e.stage as i32);
+            out.i32(e.depth as i32);
+            out.str(&e.state_hash);
+            out.str(e.origin.name());
+        }
         Event::Transition(e) => {
             let (kind, text) = match &e.action {
-                crate::Action::Turn { text, .. } => ("turn", Some(text.clone())),
+                crate::Action::Turn { text, .. } => ("turn", Some(text.as_str())),
                 crate::Action::Malformed { .. } => ("malformed", None),
             };
-            r.extend([
-                Cell::I32(e.task as i32),
-                Cell::I64(e.node as i64),
-                Cell::I64(e.child as i64),
-                Cell::I32(e.stage as i32),
-                Cell::I32(e.step as i32),
-                Cell::Str(e.raw.clone()),
-                Cell::Str(kind.into()),
-                Cell::opt_str(text),
-                Cell::opt_str(e.tool_call.as_ref().map(|c| c.name.clone())),
-                Cell::opt_str(e.tool_call.as_ref().map(|c| canonical_json(&Value::Object(c.arguments.clone())))),
-                Cell::opt_str(
-                    e.feedback
-                        .as_ref()
-                        .map(|f| serde_json::to_value(f.status).expect("status").as_str().expect("str").to_string()),
-                ),
-                Cell::opt_str(e.feedback.as_ref().map(|f| f.code.clone())),
-                Cell::opt_str(e.feedback.as_ref().map(|f| f.text.clone())),
-                Cell::Str(e.child_hash.clone()),
-                Cell::Bool(e.valid),
-                class(e.failure_class),
-                Cell::Bool(e.stage_closed),
-                e.stage_success.map_or(Cell::Null, Cell::Bool),
-                class(e.stage_failure),
-                Cell::opt_i64(e.model_call),
-            ]);
+            out.i32(e.task as i32);
+            out.i64(e.node as i64);
+            out.i64(e.child as i64);
+            out.i32(e.stage as i32);
+            out.i32(e.step as i32);
+            out.str(&e.raw);
+            out.str(kind);
+            out.opt_str(text);
+            out.opt_str(e.tool_call.as_ref().map(|c| c.name.as_str()));
+            match &e.tool_call {
+                Some(c) => out.text(|buf| write_canonical_object(&c.arguments, buf)),
+                None => out.null(),
+            }
+            out.opt_str(e.feedback.as_ref().map(|f| f.status.name()));
+            out.opt_str(e.feedback.as_ref().map(|f| f.code.as_str()));
+            out.opt_str(e.feedback.as_ref().map(|f| f.text.as_str()));
+            out.str(&e.child_hash);
+            out.bool(e.valid);
+            out.opt_str(class(e.failure_class));
+            out.bool(e.stage_closed);
+            out.opt_bool(e.stage_success);
+            out.opt_str(class(e.stage_failure));
+            out.opt_i64(e.model_call);
         }
-        Event::ModelCall(e) => r.extend([
-            Cell::I32(e.task as i32),
-            Cell::I64(e.call as i64),
-            Cell::I64(e.node as i64),
-            Cell::Str(e.role.name().into()),
-            Cell::Str(e.model.clone()),
-            Cell::json(&e.request),
-            Cell::Str(e.response.clone()),
-            e.parsed.as_ref().map_or(Cell::Null, Cell::json),
-            Cell::opt_str(e.parse_error.clone()),
-            Cell::F64(e.latency_ms),
-            Cell::opt_i32(e.prompt_tokens),
-            Cell::opt_i32(e.completion_tokens),
-        ]),
+        Event::ModelCall(e) => {
+            out.i32(e.task as i32);
+            out.i64(e.call as i64);
+            out.i64(e.node as i64);
+            out.str(e.role.name());
+            out.str(&e.model);
+            out.json(&e.request);
+            out.str(&e.response);
+            match &e.parsed {
+                Some(v) => out.json(v),
+                None => out.null(),
+            }
+            out.opt_str(e.parse_error.as_deref());
+            out.f64(e.latency_ms);
+            out.opt_i32(e.prompt_tokens);
+            out.opt_i32(e.completion_tokens);
+        }
         Event::Intervention(e) => {
-            r.extend([
-                Cell::I32(e.task as i32),
-                Cell::I64(e.intervention as i64),
-                Cell::I64(e.leaf as i64),
-                Cell::I32(e.stage as i32),
-                class(e.failure_class),
-                Cell::I32(e.diagnosed_step as i32),
-                Cell::Str(e.diagnosis.clone()),
-                Cell::json(&serde_json::to_value(&e.candidates).expect("candidates")),
-                Cell::I32(e.candidates.len() as i32),
-                Cell::json(&serde_json::to_value(&e.model_calls).expect("ids")),
-            ]);
+            out.i32(e.task as i32);
+            out.i64(e.intervention as i64);
+            out.i64(e.leaf as i64);
+            out.i32(e.stage as i32);
+            out.opt_str(class(e.failure_class));
+            out.i32(e.diagnosed_step as i32);
+            out.str(&e.diagnosis);
+            out.json(&serde_json::to_value(&e.candidates).expect("candidates"));
+            out.i32(e.candidates.len() as i32);
+            out.json(&serde_json::to_value(&e.model_calls).expect("ids"));
             for kind in [crate::events::CandidateKind::Correction, crate::events::CandidateKind::Recovery] {
                 let mut of_kind = e.candidates.iter().filter(|c| c.kind == kind);
                 let c = of_kind.next();
                 debug_assert!(of_kind.next().is_none(), "two {kind:?} candidates in one intervention");
-                r.extend([
-                    Cell::opt_i64(c.map(|c| c.node)),
-                    Cell::opt_i64(c.and_then(|c| c.child)),
-                    c.map_or(Cell::Null, |c| Cell::json(&serde_json::to_value(&c.action).expect("action"))),
-                ]);
+                out.opt_i64(c.map(|c| c.node));
+                out.opt_i64(c.and_then(|c| c.child));
+                match c {
+                    Some(c) => out.json(&serde_json::to_value(&c.action).expect("action")),
+                    None => out.null(),
+                }
             }
         }
-        Event::Rollout(e) => r.extend([
-            Cell::I32(e.task as i32),
-            Cell::I64(e.rollout as i64),
-            Cell::I64(e.root as i64),
-            Cell::I64(e.leaf as i64),
-            Cell::I32(e.stage as i32),
-            Cell::Bool(e.success),
-            class(e.failure_class),
-            Cell::I32(e.steps as i32),
-        ]),
-        Event::RolloutEdge(e) => r.extend([
-            Cell::I32(e.task as i32),
-            Cell::I64(e.rollout as i64),
-            Cell::I64(e.node as i64),
-            Cell::I64(e.child as i64),
-            Cell::I32(e.stage as i32),
-        ]),
+        Event::Rollout(e) => {
+            out.i32(e.task as i32);
+            out.i64(e.rollout as i64);
+            out.i64(e.root as i64);
+            out.i64(e.leaf as i64);
+            out.i32(e.stage as i32);
+            out.bool(e.success);
+            out.opt_str(class(e.failure_class));
+            out.i32(e.steps as i32);
+        }
+        Event::RolloutEdge(e) => {
+            out.i32(e.task as i32);
+            out.i64(e.rollout as i64);
+            out.i64(e.node as i64);
+            out.i64(e.child as i64);
+            out.i32(e.stage as i32);
+        }
     }
-    r.push(Cell::Ts((log_time_ns / 1_000) as i64));
-    r
+    out.ts((log_time_ns / 1_000) as i64);
 }
 
 #[cfg(test)]

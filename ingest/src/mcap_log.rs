@@ -28,6 +28,12 @@ pub fn write_options() -> WriteOptions {
         .profile("magma")
         .library(crate::library_string())
         .chunk_size(Some(CHUNK_BYTES))
+        // Compress each chunk on the writing thread. The crate's default
+        // (one zstd worker per physical core) gives the same bytes for
+        // 64 KiB chunks but spawns threads per file and hides the
+        // compression from the caller's CPU profile; a rayon worker per
+        // batch already keeps the cores busy.
+        .compression_threads(0)
 }
 
 /// An MCAP file being written.

@@ -66,11 +66,27 @@ pub fn write_canonical_json(v: &Value, out: &mut Vec<u8>) {
 /// Appends the text of `canonical_json(&Value::Object(m.clone()))` to `out`.
 pub fn write_canonical_object(m: &Map<String, Value>, out: &mut Vec<u8>) {
     // Keys are unique, so sorting by key alone is the order of
-    // `canonical_object`.
-    let mut entries: Vec<(&String, &Value)> = m.iter().collect();
-    entries.sort_unstable_by(|a, b| a.0.cmp(b.0));
+    // `canonical_object`. Small objects (nearly all of them: chat messages,
+    // tool arguments) are sorted on the stack, without an allocation.
+    const SMALL: usize = 8;
+    if m.len() <= SMALL {
+        let mut entries: [Option<(&String, &Value)>; SMALL] = [None; SMALL];
+        for (slot, e) in entries.iter_mut().zip(m.iter()) {
+            *slot = Some(e);
+        }
+        let entries = &mut entries[..m.len()];
+        entries.sort_unstable_by(|a, b| a.map(|e| e.0).cmp(&b.map(|e| e.0)));
+        write_entries(entries.iter().flatten().copied(), out);
+    } else {
+        let mut entries: Vec<(&String, &Value)> = m.iter().collect();
+        entries.sort_unstable_by(|a, b| a.0.cmp(b.0));
+        write_entries(entries.into_iter(), out);
+    }
+}
+
+fn write_entries<'a>(entries: impl Iterator<Item = (&'a String, &'a Value)>, out: &mut Vec<u8>) {
     out.push(b'{');
-    for (i, (k, v)) in entries.into_iter().enumerate() {
+    for (i, (k, v)) in entries.enumerate() {
         if i > 0 {
             out.push(b',');
         }
@@ -246,6 +262,10 @@ mod tests {
                 r#"{"Z":true,"a":1.5,"b":[1,{"a\"q":"x\ny","z":null}]}"#,
             ),
             (json!([]), "[]"),
+            (
+                json!({"j": 1, "i": 2, "h": 3, "g": 4, "f": 5, "e": 6, "d": 7, "c": 8, "b": {"y": 1, "x": 2}, "a": 0}),
+                r#"{"a":0,"b":{"x":2,"y":1},"c":8,"d":7,"e":6,"f":5,"g":4,"h":3,"i":2,"j":1}"#,
+            ),
             (json!({}), "{}"),
             (json!("é"), "\"é\""),
             (json!(-3), "-3"),

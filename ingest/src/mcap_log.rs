@@ -19,7 +19,9 @@ use crate::error::{Error, IoContext, Result};
 /// Target uncompressed chunk size: small enough that one task's events sit
 /// in a few chunks, so an indexed read touches little else.
 pub const CHUNK_BYTES: u64 = 64 * 1024;
-pub const ZSTD_LEVEL: u32 = 3;
+/// zstd level 1 (fast strategy): about 12% of logging's instructions less
+/// than level 3 on the campaign bench, for files about 2% larger.
+pub const ZSTD_LEVEL: u32 = 1;
 
 pub fn write_options() -> WriteOptions {
     WriteOptions::new()

@@ -27,7 +27,10 @@ pub const ROW_GROUP_ROWS: usize = 64 * 1024;
 
 pub fn writer_properties() -> WriterProperties {
     WriterProperties::builder()
-        .set_compression(Compression::ZSTD(ZstdLevel::try_new(3).expect("level")))
+        // Level 1, as for the MCAP chunks: each column chunk gets a fresh
+        // zstd context, and level 1's smaller tables are cheaper to set up
+        // and fill (see `mcap_log::ZSTD_LEVEL`).
+        .set_compression(Compression::ZSTD(ZstdLevel::try_new(1).expect("level")))
         .set_created_by(crate::library_string())
         .set_max_row_group_row_count(Some(ROW_GROUP_ROWS))
         .set_key_value_metadata(Some(vec![KeyValue::new("magma.events_version".into(), EVENTS_VERSION.to_string())]))

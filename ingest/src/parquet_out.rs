@@ -27,9 +27,10 @@ pub const ROW_GROUP_ROWS: usize = 64 * 1024;
 
 pub fn writer_properties() -> WriterProperties {
     WriterProperties::builder()
-        // Level 1, as for the MCAP chunks: each column chunk gets a fresh
-        // zstd context, and level 1's smaller tables are cheaper to set up
-        // and fill (see `mcap_log::ZSTD_LEVEL`).
+        // zstd level 1, not 3: each column chunk gets a fresh zstd context,
+        // and level 1's smaller tables are cheaper to set up and fill (about
+        // 5M fewer instructions on the campaign bench, of about 150M for
+        // logging; files about 2% larger).
         .set_compression(Compression::ZSTD(ZstdLevel::try_new(1).expect("level")))
         .set_created_by(crate::library_string())
         .set_max_row_group_row_count(Some(ROW_GROUP_ROWS))

@@ -41,40 +41,60 @@ pub fn canonical_json(v: &Value) -> String {
     // JSON-valued cell through here, and per-level strings and joins were
     // most of the cost of logging (see BENCHMARKS.md).
     let mut out = Vec::new();
-    write_canonical(v, &mut out);
+    write_canonical_json(v, &mut out);
     String::from_utf8(out).expect("serde_json writes UTF-8")
 }
 
-fn write_canonical(v: &Value, out: &mut Vec<u8>) {
+/// Appends the text of `canonical_json(v)` to `out`.
+pub fn write_canonical_json(v: &Value, out: &mut Vec<u8>) {
     match v {
-        Value::Object(m) => {
-            // Keys are unique, so sorting by key alone is the order of
-            // `canonical_object`.
-            let mut entries: Vec<(&String, &Value)> = m.iter().collect();
-            entries.sort_unstable_by(|a, b| a.0.cmp(b.0));
-            out.push(b'{');
-            for (i, (k, v)) in entries.into_iter().enumerate() {
-                if i > 0 {
-                    out.push(b',');
-                }
-                serde_json::to_writer(&mut *out, k).expect("a string serializes");
-                out.push(b':');
-                write_canonical(v, out);
-            }
-            out.push(b'}');
-        }
+        Value::Object(m) => write_canonical_object(m, out),
         Value::Array(a) => {
             out.push(b'[');
             for (i, x) in a.iter().enumerate() {
                 if i > 0 {
                     out.push(b',');
                 }
-                write_canonical(x, out);
+                write_canonical_json(x, out);
             }
             out.push(b']');
         }
         scalar => serde_json::to_writer(&mut *out, scalar).expect("a scalar serializes"),
     }
+}
+
+/// Appends the text of `canonical_json(&Value::Object(m.clone()))` to `out`.
+pub fn write_canonical_object(m: &Map<String, Value>, out: &mut Vec<u8>) {
+    // Keys are unique, so sorting by key alone is the order of
+    // `canonical_object`. Small objects (nearly all of them: chat messages,
+    // tool arguments) are sorted on the stack, without an allocation.
+    const SMALL: usize = 8;
+    if m.len() <= SMALL {
+        let mut entries: [Option<(&String, &Value)>; SMALL] = [None; SMALL];
+        for (slot, e) in entries.iter_mut().zip(m.iter()) {
+            *slot = Some(e);
+        }
+        let entries = &mut entries[..m.len()];
+        entries.sort_unstable_by(|a, b| a.map(|e| e.0).cmp(&b.map(|e| e.0)));
+        write_entries(entries.iter().flatten().copied(), out);
+    } else {
+        let mut entries: Vec<(&String, &Value)> = m.iter().collect();
+        entries.sort_unstable_by(|a, b| a.0.cmp(b.0));
+        write_entries(entries.into_iter(), out);
+    }
+}
+
+fn write_entries<'a>(entries: impl Iterator<Item = (&'a String, &'a Value)>, out: &mut Vec<u8>) {
+    out.push(b'{');
+    for (i, (k, v)) in entries.enumerate() {
+        if i > 0 {
+            out.push(b',');
+        }
+        serde_json::to_writer(&mut *out, k).expect("a string serializes");
+        out.push(b':');
+        write_canonical_json(v, out);
+    }
+    out.push(b'}');
 }
 
 /// One policy turn. Text-only turns (answers, refusals, clarifications) are
@@ -125,6 +145,18 @@ pub enum FeedbackStatus {
     Error,
     /// The skill ran but reported nothing (a "missing feedback" perturbation).
     Silent,
+}
+
+impl FeedbackStatus {
+    /// The serde name (snake_case).
+    pub fn name(self) -> &'static str {
+        match self {
+            FeedbackStatus::Ok => "ok",
+            FeedbackStatus::Failed => "failed",
+            FeedbackStatus::Error => "error",
+            FeedbackStatus::Silent => "silent",
+        }
+    }
 }
 
 /// Tool feedback `q in E`: the outcome class, a machine-readable code and the
@@ -230,11 +262,23 @@ mod tests {
                 r#"{"Z":true,"a":1.5,"b":[1,{"a\"q":"x\ny","z":null}]}"#,
             ),
             (json!([]), "[]"),
+            (
+                json!({"j": 1, "i": 2, "h": 3, "g": 4, "f": 5, "e": 6, "d": 7, "c": 8, "b": {"y": 1, "x": 2}, "a": 0}),
+                r#"{"a":0,"b":{"x":2,"y":1},"c":8,"d":7,"e":6,"f":5,"g":4,"h":3,"i":2,"j":1}"#,
+            ),
             (json!({}), "{}"),
             (json!("é"), "\"é\""),
             (json!(-3), "-3"),
         ] {
             assert_eq!(canonical_json(&v), want);
+        }
+    }
+
+    #[test]
+    fn feedback_status_names_are_the_serde_names() {
+        use super::FeedbackStatus::*;
+        for s in [Ok, Failed, Error, Silent] {
+            assert_eq!(serde_json::to_value(s).unwrap(), serde_json::Value::from(s.name()));
         }
     }
 }

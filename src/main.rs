@@ -176,9 +176,10 @@ enum Command {
         /// Allow DDL, DML and COPY (they only change this session, never the lake's files).
         #[arg(long)]
         allow_write: bool,
-        /// Bytes the query's operators may hold before spilling to a temporary directory.
-        #[arg(long, value_name = "BYTES", default_value_t = magma_query::session::MEMORY_LIMIT_DEFAULT)]
-        memory_limit: usize,
+        /// Bytes the query's operators may hold before spilling to a temporary directory
+        /// (default: half the machine's memory).
+        #[arg(long, value_name = "BYTES")]
+        memory_limit: Option<usize>,
         /// Worker threads and partitions (default: the machine's cores).
         #[arg(long, value_name = "N")]
         threads: Option<usize>,
@@ -190,6 +191,9 @@ enum Command {
         /// Runs to show (default: every run of the lake).
         #[arg(long = "run", value_name = "NAME")]
         runs: Vec<String>,
+        /// Bytes the queries' operators may hold (default: half the machine's memory).
+        #[arg(long, value_name = "BYTES")]
+        memory_limit: Option<usize>,
     },
     /// Export a run's selected (state, action) pairs as an SFT dataset.
     Export {
@@ -310,7 +314,8 @@ fn run(cli: Cli) -> Result<()> {
         Command::Demo { lake, out, tasks } => demo(&lake, &out, tasks),
         Command::Query { lake, sql, format, allow_write, memory_limit, threads } => {
             let format = Format::parse(&format)?;
-            let opts = SessionOptions { memory_limit, threads, ..SessionOptions::default() };
+            let mut opts = SessionOptions { threads, ..SessionOptions::default() };
+            opts.memory_limit = memory_limit.unwrap_or(opts.memory_limit);
             let session = LakeSession::open(&lake, &opts)?;
             let (schema, batches) = session.query(&sql, allow_write)?;
             print!("{}", render(&schema, &batches, format)?);
@@ -326,8 +331,10 @@ fn run(cli: Cli) -> Result<()> {
             }
             Ok(())
         }
-        Command::Metrics { lake, runs } => {
-            let session = LakeSession::open(&lake, &SessionOptions::default())?;
+        Command::Metrics { lake, runs, memory_limit } => {
+            let mut opts = SessionOptions::default();
+            opts.memory_limit = memory_limit.unwrap_or(opts.memory_limit);
+            let session = LakeSession::open(&lake, &opts)?;
             print!("{}", table2(&session, &runs)?.render());
             Ok(())
         }

@@ -27,9 +27,28 @@ use magma_schemas::tables::{PARTITION_COLUMN, schema};
 use crate::error::{Error, Result};
 use crate::views::VIEWS;
 
+/// The bound on the memory a query's operators may hold when the machine's
+/// memory is unknown: 2 GiB.
+pub const MEMORY_LIMIT_FALLBACK: usize = 2 << 30;
+
 /// Default bound on the memory a query's operators may hold before they
-/// spill (sorts, aggregations, joins): 2 GiB.
-pub const MEMORY_LIMIT_DEFAULT: usize = 2 << 30;
+/// spill (sorts, aggregations) or fail (a hash join's build side, which
+/// DataFusion 56 cannot spill): half the machine's physical memory, else
+/// `MEMORY_LIMIT_FALLBACK`. A fixed 2 GiB could not join the transitions of
+/// a 10-million-transition lake.
+pub fn memory_limit_default() -> usize {
+    std::fs::read_to_string("/proc/meminfo")
+        .ok()
+        .and_then(|m| physical_memory(&m))
+        .map_or(MEMORY_LIMIT_FALLBACK, |total| (total / 2).max(256 << 20))
+}
+
+/// `MemTotal` of a /proc/meminfo text, in bytes.
+fn physical_memory(meminfo: &str) -> Option<usize> {
+    let line = meminfo.lines().find(|l| l.starts_with("MemTotal:"))?;
+    let kib: usize = line.split_whitespace().nth(1)?.parse().ok()?;
+    kib.checked_mul(1024)
+}
 
 /// Caps of the session's caches of file listings, file statistics and
 /// Parquet footers (see `LakeSession::open`).
@@ -49,7 +68,7 @@ pub struct SessionOptions {
 
 impl Default for SessionOptions {
     fn default() -> Self {
-        SessionOptions { memory_limit: MEMORY_LIMIT_DEFAULT, spill_dir: None, threads: None }
+        SessionOptions { memory_limit: memory_limit_default(), spill_dir: None, threads: None }
     }
 }
 
@@ -309,5 +328,19 @@ fn describe(e: &DataFusionError, sql: &str) -> String {
     match span {
         Some(s) => format!("{msg} (at line {}, column {})", s.start.line, s.start.column),
         None => msg,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn memory_total_is_read_from_meminfo() {
+        let m = "MemTotal:       24576000 kB\nMemFree:        1000 kB\n";
+        assert_eq!(physical_memory(m), Some(24576000 * 1024));
+        assert_eq!(physical_memory("MemFree: 3 kB\n"), None);
+        assert_eq!(physical_memory("MemTotal: lots kB\n"), None);
+        assert!(memory_limit_default() >= 256 << 20);
     }
 }

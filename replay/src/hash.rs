@@ -351,53 +351,30 @@ impl<'b, 'a, W: Sink> ser::Serializer for &'b mut Encoder<'a, W> {
     }
 }
 
-impl<W: Sink> SerializeSeq for &mut Encoder<'_, W> {
-    type Ok = ();
-    type Error = EncodeError;
-    fn serialize_element<T: Serialize + ?Sized>(&mut self, value: &T) -> Res {
-        value.serialize(&mut **self)
-    }
-    fn end(self) -> Res {
-        self.out.put(&[END]);
-        Ok(())
-    }
+/// The sequence-like compounds: each element encoded in order, then the end
+/// tag. serde needs one trait per kind; they differ only in the method name.
+macro_rules! sequence_compound {
+    ($($kind:path => $method:ident),* $(,)?) => {$(
+        impl<W: Sink> $kind for &mut Encoder<'_, W> {
+            type Ok = ();
+            type Error = EncodeError;
+            fn $method<T: Serialize + ?Sized>(&mut self, value: &T) -> Res {
+                value.serialize(&mut **self)
+            }
+            fn end(self) -> Res {
+                self.out.put(&[END]);
+                Ok(())
+            }
+        }
+    )*};
 }
 
-impl<W: Sink> SerializeTuple for &mut Encoder<'_, W> {
-    type Ok = ();
-    type Error = EncodeError;
-    fn serialize_element<T: Serialize + ?Sized>(&mut self, value: &T) -> Res {
-        value.serialize(&mut **self)
-    }
-    fn end(self) -> Res {
-        self.out.put(&[END]);
-        Ok(())
-    }
-}
-
-impl<W: Sink> ser::SerializeTupleStruct for &mut Encoder<'_, W> {
-    type Ok = ();
-    type Error = EncodeError;
-    fn serialize_field<T: Serialize + ?Sized>(&mut self, value: &T) -> Res {
-        value.serialize(&mut **self)
-    }
-    fn end(self) -> Res {
-        self.out.put(&[END]);
-        Ok(())
-    }
-}
-
-impl<W: Sink> ser::SerializeTupleVariant for &mut Encoder<'_, W> {
-    type Ok = ();
-    type Error = EncodeError;
-    fn serialize_field<T: Serialize + ?Sized>(&mut self, value: &T) -> Res {
-        value.serialize(&mut **self)
-    }
-    fn end(self) -> Res {
-        self.out.put(&[END]);
-        Ok(())
-    }
-}
+sequence_compound!(
+    SerializeSeq => serialize_element,
+    SerializeTuple => serialize_element,
+    ser::SerializeTupleStruct => serialize_field,
+    ser::SerializeTupleVariant => serialize_field,
+);
 
 impl<W: Sink> SerializeMap for &mut Encoder<'_, W> {
     type Ok = ();

@@ -47,8 +47,10 @@ label AS (
 -- Every candidate row of a state, validated actions first (source_order 0)
 -- in their order, then labels in theirs. Within validated rows
 -- `intervention` and `kind_order` are NULL alike, within labels `succ` and
--- `rollouts` are, so one ordering ranks both; the first row of a state is
--- its selection. One ranking over one union reads `subtree_success` once.
+-- `rollouts` are, so one ordering ranks both, and it is total (a state's
+-- validated rows differ in `child`, its labels in intervention and kind).
+-- The first row of a state in that order is its selection. One ordering
+-- over one union reads `subtree_success` once.
 pick AS (
     SELECT s.run, s.task, s.stage, s.node, s.child, s.origin, 'validated' AS source,
            s.rollouts, s.successes, s.succ,
@@ -63,13 +65,19 @@ pick AS (
            1 AS source_order, l.kind_order
     FROM label l
 ),
+-- A row is first of its state when the row before it in the global order
+-- belongs to another state. (`ROW_NUMBER() OVER (PARTITION BY run, node
+-- ...)` says the same, but DataFusion 56 keeps state per window partition,
+-- and a run has millions of states: 13.6 s of 42 on a 10M-transition lake,
+-- against 3 s for this single ordered pass.)
 ranked AS (
     SELECT p.*,
-           ROW_NUMBER() OVER (PARTITION BY p.run, p.node
-                              ORDER BY p.source_order, p.succ DESC, p.rollouts DESC,
-                                       p.intervention, p.kind_order, p.child) AS rank
+           LAG(p.run) OVER (ORDER BY p.run, p.node, p.source_order, p.succ DESC, p.rollouts DESC,
+                                     p.intervention, p.kind_order, p.child) AS prev_run,
+           LAG(p.node) OVER (ORDER BY p.run, p.node, p.source_order, p.succ DESC, p.rollouts DESC,
+                                      p.intervention, p.kind_order, p.child) AS prev_node
     FROM pick p
 )
 SELECT run, task, stage, node, child, origin, source, rollouts, successes, succ, intervention, label_action
 FROM ranked
-WHERE rank = 1
+WHERE prev_node IS NULL OR prev_node <> node OR prev_run <> run

@@ -30,7 +30,7 @@ pub fn writer_properties() -> WriterProperties {
         // zstd level 1, not 3: each column chunk gets a fresh zstd context,
         // and level 1's smaller tables are cheaper to set up and fill (about
         // 5M fewer instructions on the campaign bench, of about 150M for
-        // logging; files about 2% larger).
+        // logging; files about 1% larger).
         .set_compression(Compression::ZSTD(ZstdLevel::try_new(1).expect("level")))
         .set_created_by(crate::library_string())
         .set_max_row_group_row_count(Some(ROW_GROUP_ROWS))
@@ -100,15 +100,7 @@ impl TableBuilder {
         debug_assert_eq!(event.kind(), self.kind);
         self.at = 0;
         write_row(event, log_time, self);
-        assert_eq!(
-            self.at,
-            self.columns.len(),
-            "{} row has {} cells for {} columns",
-            self.kind.table(),
-            self.at,
-            self.columns.len()
-        );
-        self.rows += 1;
+        self.end_row();
     }
 
     /// Appends a row given as cells.
@@ -125,6 +117,11 @@ impl TableBuilder {
                 Cell::Null => self.null(),
             }
         }
+        self.end_row();
+    }
+
+    /// Closes the row just written: every column got exactly one cell.
+    fn end_row(&mut self) {
         assert_eq!(
             self.at,
             self.columns.len(),

@@ -391,37 +391,29 @@ impl<W: Sink> SerializeMap for &mut Encoder<'_, W> {
     }
 }
 
-impl<W: Sink> SerializeStruct for &mut Encoder<'_, W> {
-    type Ok = ();
-    type Error = EncodeError;
-    fn serialize_field<T: Serialize + ?Sized>(&mut self, _key: &'static str, value: &T) -> Res {
-        value.serialize(&mut **self)
-    }
-    fn skip_field(&mut self, _key: &'static str) -> Res {
-        self.out.put(&[SKIPPED]);
-        Ok(())
-    }
-    fn end(self) -> Res {
-        self.out.put(&[END]);
-        Ok(())
-    }
+/// The struct-like compounds: field values in declaration order, a marker
+/// for a skipped field, then the end tag; the names are left out.
+macro_rules! struct_compound {
+    ($($kind:path),* $(,)?) => {$(
+        impl<W: Sink> $kind for &mut Encoder<'_, W> {
+            type Ok = ();
+            type Error = EncodeError;
+            fn serialize_field<T: Serialize + ?Sized>(&mut self, _key: &'static str, value: &T) -> Res {
+                value.serialize(&mut **self)
+            }
+            fn skip_field(&mut self, _key: &'static str) -> Res {
+                self.out.put(&[SKIPPED]);
+                Ok(())
+            }
+            fn end(self) -> Res {
+                self.out.put(&[END]);
+                Ok(())
+            }
+        }
+    )*};
 }
 
-impl<W: Sink> ser::SerializeStructVariant for &mut Encoder<'_, W> {
-    type Ok = ();
-    type Error = EncodeError;
-    fn serialize_field<T: Serialize + ?Sized>(&mut self, _key: &'static str, value: &T) -> Res {
-        value.serialize(&mut **self)
-    }
-    fn skip_field(&mut self, _key: &'static str) -> Res {
-        self.out.put(&[SKIPPED]);
-        Ok(())
-    }
-    fn end(self) -> Res {
-        self.out.put(&[END]);
-        Ok(())
-    }
-}
+struct_compound!(SerializeStruct, ser::SerializeStructVariant);
 
 #[cfg(test)]
 mod tests {

@@ -554,9 +554,9 @@ mod tests {
 
     #[test]
     fn the_hash_is_a_function_of_exactly_the_json_state() {
-        // Over every state of expert runs (and of the same runs with a
-        // different first stage), two states have equal binary encodings
-        // exactly when their JSON encodings are equal.
+        // Over every state of expert runs, and a replay of each, two states
+        // have equal binary encodings exactly when their JSON encodings are
+        // equal.
         let mut json_of: BTreeMap<Vec<u8>, Vec<u8>> = BTreeMap::new();
         let mut bin_of: BTreeMap<Vec<u8>, Vec<u8>> = BTreeMap::new();
         for id in ScenarioId::ALL {

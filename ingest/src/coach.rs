@@ -429,6 +429,7 @@ pub fn log_call(
         node,
         role,
         model: model.to_string(),
+        messages: vec![],
         request,
         response,
         parsed: Some(answer),

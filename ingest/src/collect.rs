@@ -13,7 +13,8 @@ use magma_replay::rng::derive_seed;
 use magma_replay::{TaskSpec, World};
 use magma_schemas::chat::{ChatMessage, action_message, observation_message, system_message};
 use magma_schemas::events::{
-    Event, ModelCall, Node, Origin, Role, Rollout, RolloutEdge, StageStarted, TaskStarted, Transition,
+    ChatMessageLogged, Event, ModelCall, Node, Origin, Role, Rollout, RolloutEdge, StageStarted, TaskStarted,
+    Transition,
 };
 use magma_schemas::{Action, Observation, ObservationEvent, ToolSpec};
 use serde_json::json;
@@ -32,6 +33,8 @@ pub struct NodeRef {
     pub depth: u32,
     /// The chat the policy sees in this state.
     pub messages: Vec<ChatMessage>,
+    /// The `chat_message` ids of `messages`, one each.
+    pub message_ids: Vec<u64>,
 }
 
 /// Per-task statistics the driver reports.
@@ -95,6 +98,7 @@ impl<'r, 's> TaskRun<'r, 's> {
             seed: self.spec.seed(),
             stages: self.spec.stages_len() as u32,
             spec: self.spec.to_json(),
+            tools: self.tools.iter().map(ToolSpec::json_schema).collect(),
         }))?;
         let world = World::new(self.spec.clone());
         let id = self.rec.next_node();
@@ -110,10 +114,12 @@ impl<'r, 's> TaskRun<'r, 's> {
             state_hash: hash,
             origin: Origin::Root,
         }))?;
-        let mut messages = vec![system_message(&self.tools)];
-        let obs = self.realize(world.instruction_observation(), &world, id)?;
-        messages.extend(observation_message(&obs, None));
-        let root = NodeRef { id, world, depth: 0, messages };
+        let mut root = NodeRef { id, world, depth: 0, messages: vec![], message_ids: vec![] };
+        self.append_message(&mut root, system_message(&self.tools))?;
+        let obs = self.realize(root.world.instruction_observation(), &root.world, id)?;
+        if let Some(m) = observation_message(&obs, None) {
+            self.append_message(&mut root, m)?;
+        }
         self.stage_started(&root)?;
         Ok(root)
     }
@@ -147,12 +153,9 @@ impl<'r, 's> TaskRun<'r, 's> {
     pub fn sample_seeded(&mut self, node: &NodeRef, n: usize, seed: u64) -> Result<Vec<(Sample, u64)>> {
         let req = PolicyRequest { world: &node.world, messages: &node.messages, tools: &self.tools };
         let samples = self.policy.sample(&req, n, seed);
-        let request = json!({
-            "model": self.policy.model(),
-            "messages": node.messages,
-            "tools": self.tools.iter().map(ToolSpec::json_schema).collect::<Vec<_>>(),
-            "n": n,
-        });
+        // A stand-in's request is its parameters: the chat is `messages`,
+        // the tools are the task's.
+        let request = json!({ "model": self.policy.model(), "n": n });
         let mut out = Vec::new();
         for s in samples {
             let call = self.rec.next_call();
@@ -163,6 +166,7 @@ impl<'r, 's> TaskRun<'r, 's> {
                 node: node.id,
                 role: Role::Policy,
                 model: self.policy.model(),
+                messages: node.message_ids.clone(),
                 // A served model's call logs what went over the wire.
                 request: s.exchange.as_ref().map_or_else(|| request.clone(), |e| e.request.clone()),
                 response: s.exchange.as_ref().map_or_else(|| s.raw.clone(), |e| e.response.clone()),
@@ -229,12 +233,39 @@ impl<'r, 's> TaskRun<'r, 's> {
         }))?;
         self.stats.transitions += 1;
         let call_id = format!("call_{}", node.depth);
-        let mut messages = node.messages.clone();
-        messages.push(action_message(action, raw, &call_id));
         let obs = self.realize(world.observation_after(&outcome), &world, id)?;
+        let mut child = NodeRef {
+            id,
+            world,
+            depth: node.depth + 1,
+            messages: node.messages.clone(),
+            message_ids: node.message_ids.clone(),
+        };
+        self.append_message(&mut child, action_message(action, raw, &call_id))?;
         let tool_turn = action.tool_call().is_some() && outcome.closed.is_none();
-        messages.extend(observation_message(&obs, tool_turn.then_some(call_id.as_str())));
-        Ok((NodeRef { id, world, depth: node.depth + 1, messages }, outcome))
+        if let Some(m) = observation_message(&obs, tool_turn.then_some(call_id.as_str())) {
+            self.append_message(&mut child, m)?;
+        }
+        Ok((child, outcome))
+    }
+
+    /// Appends `chat` to `node`'s conversation, logged as a chat message of
+    /// `node` (the state it first describes).
+    pub fn append_message(&mut self, node: &mut NodeRef, chat: ChatMessage) -> Result<()> {
+        let message = self.rec.next_message();
+        let event = Event::ChatMessage(ChatMessageLogged {
+            run: self.rec.run.clone(),
+            task: self.rec.task,
+            message,
+            node: node.id,
+            position: node.messages.len() as u32,
+            chat,
+        });
+        self.rec.emit_ref(&event)?;
+        let Event::ChatMessage(e) = event else { unreachable!("a chat message event") };
+        node.messages.push(e.chat);
+        node.message_ids.push(message);
+        Ok(())
     }
 
     /// The observation with its instruction as SimUser realizes it: once per
@@ -261,6 +292,7 @@ impl<'r, 's> TaskRun<'r, 's> {
             node,
             role: Role::Simuser,
             model: simuser.model(),
+            messages: vec![],
             request: ex.as_ref().map_or_else(|| json!({ "stage": stage, "instruction": text }), |e| e.request.clone()),
             response: ex.as_ref().map_or_else(|| chosen.clone(), |e| e.response.clone()),
             parsed: realized.text.as_ref().map(|t| json!({ "stage": stage, "instruction": t })),

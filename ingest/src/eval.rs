@@ -129,6 +129,7 @@ fn expert_call(tr: &mut TaskRun<'_, '_>, node: &NodeRef) -> Result<(magma_schema
         node: node.id,
         role: Role::Expert,
         model: EXPERT_MODEL.into(),
+        messages: node.message_ids.clone(),
         request: json!({ "node": node.id, "prefix": "recovery suite" }),
         response: raw.clone(),
         parsed: Some(serde_json::to_value(&action).expect("action")),

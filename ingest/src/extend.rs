@@ -32,7 +32,7 @@ use std::sync::Arc;
 use magma_replay::rng::derive_seed;
 use magma_replay::{TaskSpec, World};
 use magma_schemas::canonical_json;
-use magma_schemas::chat::{action_message, observation_message, system_message};
+use magma_schemas::chat::ChatMessage;
 use magma_schemas::events::{Event, Transition, task_of_id};
 use serde_json::{Value, json};
 
@@ -66,6 +66,8 @@ struct Logged {
     transitions: BTreeMap<u64, Transition>,
     hashes: BTreeMap<u64, String>,
     stage_starts: BTreeSet<u64>,
+    /// node -> the chat messages its state appended: (position, id, message)
+    messages: BTreeMap<u64, Vec<(u32, u64, ChatMessage)>>,
 }
 
 fn logged(lake: &Lake, run: &str, task: u32) -> Result<Logged> {
@@ -74,6 +76,7 @@ fn logged(lake: &Lake, run: &str, task: u32) -> Result<Logged> {
     let mut transitions = BTreeMap::new();
     let mut hashes = BTreeMap::new();
     let mut stage_starts = BTreeSet::new();
+    let mut messages: BTreeMap<u64, Vec<(u32, u64, ChatMessage)>> = BTreeMap::new();
     for (_, e) in &events {
         match e {
             Event::TaskStarted(t) => {
@@ -90,16 +93,35 @@ fn logged(lake: &Lake, run: &str, task: u32) -> Result<Logged> {
             Event::StageStarted(s) => {
                 stage_starts.insert(s.node);
             }
+            Event::ChatMessage(m) => {
+                messages.entry(m.node).or_default().push((m.position, m.message, m.chat.clone()));
+            }
             _ => {}
         }
     }
     let spec = spec.ok_or_else(|| Error::corrupt(&path, format!("task {task} has no task_started event")))?;
-    Ok(Logged { spec, events, transitions, hashes, stage_starts })
+    Ok(Logged { spec, events, transitions, hashes, stage_starts, messages })
+}
+
+/// Appends the chat messages `node`'s state appended, as logged, to `at`.
+fn logged_messages(log: &Logged, node: u64, at: &mut NodeRef) -> Result<()> {
+    for (position, id, m) in log.messages.get(&node).into_iter().flatten() {
+        if *position as usize != at.messages.len() {
+            return Err(Error::Usage(format!(
+                "node {node}: logged chat message {id} is at position {position}, not {}",
+                at.messages.len()
+            )));
+        }
+        at.messages.push(m.clone());
+        at.message_ids.push(*id);
+    }
+    Ok(())
 }
 
 /// The states from the task's root to `node` rebuilt by replay (hashes
-/// checked), as the steps of `node`'s stage and the node itself.
-fn path_to(log: &Logged, node: u64, tools: &[magma_schemas::ToolSpec]) -> Result<(Vec<LoggedStep>, NodeRef)> {
+/// checked), with the chat the policy saw as logged, as the steps of
+/// `node`'s stage and the node itself.
+fn path_to(log: &Logged, node: u64) -> Result<(Vec<LoggedStep>, NodeRef)> {
     let mut chain = Vec::new();
     let mut cur = node;
     while let Some(t) = log.transitions.get(&cur) {
@@ -111,9 +133,8 @@ fn path_to(log: &Logged, node: u64, tools: &[magma_schemas::ToolSpec]) -> Result
     }
     chain.reverse();
     let world = World::new(log.spec.clone());
-    let mut messages = vec![system_message(tools)];
-    messages.extend(observation_message(&world.instruction_observation(), None));
-    let mut at = NodeRef { id: cur, world, depth: 0, messages };
+    let mut at = NodeRef { id: cur, world, depth: 0, messages: vec![], message_ids: vec![] };
+    logged_messages(log, cur, &mut at)?;
     let mut steps: Vec<LoggedStep> = Vec::new();
     for t in chain {
         let mut world = at.world.clone();
@@ -122,13 +143,14 @@ fn path_to(log: &Logged, node: u64, tools: &[magma_schemas::ToolSpec]) -> Result
         if log.hashes.get(&t.child) != Some(&hash) {
             return Err(Error::Usage(format!("node {}: the replayed state differs from the logged one", t.child)));
         }
-        let call_id = format!("call_{}", at.depth);
-        let mut messages = at.messages.clone();
-        messages.push(action_message(&t.action, &t.raw, &call_id));
-        let obs = world.observation_after(&outcome);
-        let tool_turn = t.action.tool_call().is_some() && outcome.closed.is_none();
-        messages.extend(observation_message(&obs, tool_turn.then_some(call_id.as_str())));
-        let child = NodeRef { id: t.child, world, depth: at.depth + 1, messages };
+        let mut child = NodeRef {
+            id: t.child,
+            world,
+            depth: at.depth + 1,
+            messages: at.messages.clone(),
+            message_ids: at.message_ids.clone(),
+        };
+        logged_messages(log, t.child, &mut child)?;
         if outcome.closed.is_some() {
             steps.clear();
         } else {
@@ -190,7 +212,7 @@ pub fn extend(lake: &Lake, run: &str, from: &[u64], branching: Option<u32>) -> R
             if !log.hashes.contains_key(&n) {
                 return Err(Error::Usage(format!("run {run:?} has no node {n}")));
             }
-            let (_, node) = path_to(&log, n, &log.spec.surface_tools())?;
+            let (_, node) = path_to(&log, n)?;
             if node.world.done() {
                 return Err(Error::Usage(format!("node {n} is the final state of its task: nothing to expand")));
             }
@@ -210,7 +232,7 @@ pub fn extend(lake: &Lake, run: &str, from: &[u64], branching: Option<u32>) -> R
             log.transitions.values().map(|t| tried_key(t.node, &t.action)).collect();
         let before = tr.nodes();
         for &n in ns {
-            let (prefix, node) = path_to(log, n, &tr.tools)?;
+            let (prefix, node) = path_to(log, n)?;
             tr.policy_seeds.insert(n, derive_seed(derive_seed(seed, "policy", n), "extend", marker));
             if prefix.is_empty() && !log.stage_starts.contains(&n) {
                 tr.stage_started(&node)?;

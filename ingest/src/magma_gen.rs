@@ -494,7 +494,13 @@ mod tests {
 
     fn leaf(id: u64, sig: &[&str]) -> Leaf {
         let spec = magma_replay::testing::preset(magma_schemas::ScenarioId::PressButton, "even_first", 0, false);
-        let node = NodeRef { id, world: magma_replay::World::new(spec), depth: 0, messages: Vec::new() };
+        let node = NodeRef {
+            id,
+            world: magma_replay::World::new(spec),
+            depth: 0,
+            messages: Vec::new(),
+            message_ids: Vec::new(),
+        };
         Leaf { node, signature: sig.iter().map(|s| s.to_string()).collect() }
     }
 
@@ -523,7 +529,7 @@ mod tests {
         use magma_schemas::{Feedback, chat::render_raw};
         let spec = magma_replay::testing::preset(magma_schemas::ScenarioId::PressButton, "even_first", 0, false);
         let w = magma_replay::World::new(spec);
-        let node = NodeRef { id: 0, world: w, depth: 0, messages: Vec::new() };
+        let node = NodeRef { id: 0, world: w, depth: 0, messages: Vec::new(), message_ids: Vec::new() };
         let step = |a: Action, fb: Option<Feedback>| {
             let outcome = StepOutcome { valid: true, error: None, feedback: fb, closed: None };
             Rc::new(Step { parent: node.clone(), action: a, outcome, child: node.clone() })

@@ -8,8 +8,8 @@ use std::path::Path;
 use std::sync::Arc;
 
 use arrow::array::{
-    ArrayRef, BooleanBuilder, FixedSizeBinaryBuilder, Float64Builder, Int32Builder, Int64Builder, RecordBatch,
-    StringBuilder, TimestampMicrosecondBuilder,
+    ArrayRef, BooleanBuilder, FixedSizeBinaryBuilder, Float64Builder, Int32Builder, Int64Builder, ListBuilder,
+    RecordBatch, StringBuilder, TimestampMicrosecondBuilder,
 };
 use arrow::datatypes::{DataType, Schema, TimeUnit};
 use magma_schemas::events::{EVENTS_VERSION, Event, EventKind};
@@ -46,6 +46,7 @@ enum Builder {
     Bool(BooleanBuilder),
     Ts(TimestampMicrosecondBuilder),
     Fixed(FixedSizeBinaryBuilder),
+    Ids(ListBuilder<Int64Builder>),
 }
 
 impl Builder {
@@ -60,6 +61,7 @@ impl Builder {
                 Builder::Ts(TimestampMicrosecondBuilder::new().with_timezone_opt(tz.clone()))
             }
             DataType::FixedSizeBinary(width) => Builder::Fixed(FixedSizeBinaryBuilder::new(*width)),
+            DataType::List(item) => Builder::Ids(ListBuilder::new(Int64Builder::new()).with_field(item.clone())),
             other => unreachable!("no builder for {other}"),
         }
     }
@@ -73,6 +75,7 @@ impl Builder {
             Builder::Bool(mut b) => Arc::new(b.finish()),
             Builder::Ts(mut b) => Arc::new(b.finish()),
             Builder::Fixed(mut b) => Arc::new(b.finish()),
+            Builder::Ids(mut b) => Arc::new(b.finish()),
         }
     }
 }
@@ -118,6 +121,10 @@ impl TableBuilder {
                 Cell::Bool(x) => self.bool(*x),
                 Cell::Ts(x) => self.ts(*x),
                 Cell::Bytes(x) => self.bytes(x),
+                Cell::Ids(x) => {
+                    let ids: Vec<u64> = x.iter().map(|&x| x as u64).collect();
+                    self.ids(&ids)
+                }
                 Cell::Null => self.null(),
             }
         }
@@ -222,6 +229,18 @@ impl RowSink for TableBuilder {
             _ => self.mismatch("bytes"),
         }
     }
+    fn ids(&mut self, ids: &[u64]) {
+        match self.next() {
+            Builder::Ids(b) => {
+                let v = b.values();
+                for &x in ids {
+                    v.append_value(x as i64);
+                }
+                b.append(true);
+            }
+            _ => self.mismatch("ids"),
+        }
+    }
     fn text(&mut self, write: impl FnOnce(&mut Vec<u8>)) {
         let mut text = std::mem::take(&mut self.text);
         text.clear();
@@ -293,6 +312,10 @@ pub fn cells_of(batch: &RecordBatch) -> Vec<Vec<Cell>> {
                     Cell::Ts(col.as_primitive::<TimestampMicrosecondType>().value(i))
                 }
                 DataType::FixedSizeBinary(_) => Cell::Bytes(col.as_fixed_size_binary().value(i).to_vec()),
+                DataType::List(_) => {
+                    let ids = col.as_list::<i32>().value(i);
+                    Cell::Ids(ids.as_primitive::<Int64Type>().values().to_vec())
+                }
                 other => unreachable!("no cell for {other}"),
             });
         }

@@ -13,6 +13,7 @@ pub struct Used {
     pub seq: u64,
     pub nodes: u32,
     pub calls: u32,
+    pub messages: u32,
     pub rollouts: u32,
     pub interventions: u32,
 }
@@ -27,6 +28,7 @@ impl Used {
             match e {
                 Event::Node(n) => u.nodes = u.nodes.max(seq(n.node)),
                 Event::ModelCall(m) => u.calls = u.calls.max(seq(m.call)),
+                Event::ChatMessage(m) => u.messages = u.messages.max(seq(m.message)),
                 Event::Rollout(r) => u.rollouts = u.rollouts.max(seq(r.rollout)),
                 Event::Intervention(i) => u.interventions = u.interventions.max(seq(i.intervention)),
                 _ => {}
@@ -42,6 +44,7 @@ pub struct Recorder<'s> {
     seq: u64,
     nodes: u32,
     calls: u32,
+    messages: u32,
     rollouts: u32,
     interventions: u32,
     sink: &'s mut dyn EventSink,
@@ -49,7 +52,17 @@ pub struct Recorder<'s> {
 
 impl<'s> Recorder<'s> {
     pub fn new(run: &str, task: u32, sink: &'s mut dyn EventSink) -> Recorder<'s> {
-        Recorder { run: run.to_string(), task, seq: 0, nodes: 0, calls: 0, rollouts: 0, interventions: 0, sink }
+        Recorder {
+            run: run.to_string(),
+            task,
+            seq: 0,
+            nodes: 0,
+            calls: 0,
+            messages: 0,
+            rollouts: 0,
+            interventions: 0,
+            sink,
+        }
     }
 
     /// A recorder that continues a task already in the lake (`gen --extend`):
@@ -62,6 +75,7 @@ impl<'s> Recorder<'s> {
             seq: last.seq,
             nodes: last.nodes,
             calls: last.calls,
+            messages: last.messages,
             rollouts: last.rollouts,
             interventions: last.interventions,
             sink,
@@ -69,9 +83,14 @@ impl<'s> Recorder<'s> {
     }
 
     pub fn emit(&mut self, event: Event) -> Result<()> {
+        self.emit_ref(&event)
+    }
+
+    /// `emit`, for an event the caller keeps.
+    pub fn emit_ref(&mut self, event: &Event) -> Result<()> {
         let t = log_time(self.task, self.seq);
         self.seq += 1;
-        self.sink.emit(t, &event)
+        self.sink.emit(t, event)
     }
 
     pub fn next_node(&mut self) -> u64 {
@@ -82,6 +101,11 @@ impl<'s> Recorder<'s> {
     pub fn next_call(&mut self) -> u64 {
         self.calls += 1;
         task_scoped_id(self.task, self.calls - 1)
+    }
+
+    pub fn next_message(&mut self) -> u64 {
+        self.messages += 1;
+        task_scoped_id(self.task, self.messages - 1)
     }
 
     pub fn next_rollout(&mut self) -> u64 {

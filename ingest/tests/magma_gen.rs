@@ -248,3 +248,68 @@ fn a_starved_stage_relaxes_from_upstream_pools_and_a_task_without_success_stops(
     }
     assert!(relaxed_tasks > 0, "no task relaxed");
 }
+
+/// Delegates to the noisy oracle and keeps the chat of every sampled call.
+struct Recording {
+    inner: Box<dyn magma_ingest::policy::Policy>,
+    chats: std::sync::Mutex<Vec<Vec<magma_schemas::chat::ChatMessage>>>,
+}
+
+impl magma_ingest::policy::Policy for Recording {
+    fn model(&self) -> String {
+        self.inner.model()
+    }
+    fn sample(
+        &self,
+        req: &magma_ingest::policy::PolicyRequest<'_>,
+        n: usize,
+        seed: u64,
+    ) -> Vec<magma_ingest::policy::Sample> {
+        let samples = self.inner.sample(req, n, seed);
+        self.chats.lock().unwrap().extend(std::iter::repeat_n(req.messages.to_vec(), samples.len()));
+        samples
+    }
+}
+
+#[test]
+fn every_policy_call_names_exactly_the_chat_the_policy_was_given_each_message_logged_once() {
+    let policy = Recording { inner: parse_policy("noisy-oracle:small").unwrap(), chats: Default::default() };
+    let mut sink = VecSink::default();
+    for t in Plan::round_robin(14).tasks() {
+        let spec = Arc::new(t.spec(SEED, true, Data::embedded()).unwrap());
+        let mut rec = Recorder::new("r", t.index, &mut sink);
+        let mut tr = TaskRun::new(&mut rec, spec, SEED, &policy);
+        collect_magma_gen(&mut tr, &t, 2, Some(&OracleCoach::default())).unwrap();
+    }
+    let mut messages = BTreeMap::new();
+    let mut calls = Vec::new();
+    for (_, e) in &sink.0 {
+        match e {
+            Event::ChatMessage(m) => {
+                assert!(messages.insert(m.message, m.clone()).is_none(), "message {} twice", m.message)
+            }
+            Event::ModelCall(c) if c.role == magma_schemas::events::Role::Policy => calls.push(c.clone()),
+            _ => {}
+        }
+    }
+    let chats = policy.chats.into_inner().unwrap();
+    assert_eq!(calls.len(), chats.len());
+    assert!(calls.len() > 300, "{} calls", calls.len());
+    let mut depth_max = 0;
+    for (c, chat) in calls.iter().zip(&chats) {
+        let named: Vec<_> = c.messages.iter().map(|id| &messages[id]).collect();
+        for (i, m) in named.iter().enumerate() {
+            assert_eq!(m.position as usize, i, "call {}", c.call);
+            assert_eq!(m.task, c.task);
+        }
+        let named: Vec<_> = named.into_iter().map(|m| m.chat.clone()).collect();
+        assert_eq!(&named, chat, "call {}", c.call);
+        // The stand-in's request is its parameters; the chat is not repeated there.
+        assert_eq!(c.request["model"], "noisy-oracle:small");
+        assert!(c.request.get("messages").is_none());
+        depth_max = depth_max.max(chat.len());
+    }
+    // Deep chats share their prefixes: far fewer messages than call entries.
+    let entries: usize = calls.iter().map(|c| c.messages.len()).sum();
+    assert!(depth_max > 10 && messages.len() * 3 < entries, "{} messages, {entries} entries", messages.len());
+}

@@ -5,9 +5,10 @@ use std::collections::BTreeMap;
 
 use magma_ingest::mcap_log::{McapLog, read_all, read_time_range, recover};
 use magma_ingest::parquet_out::{TableBuilder, cells_of, read_table, write_table};
+use magma_schemas::chat::{ChatMessage, action_message};
 use magma_schemas::events::*;
 use magma_schemas::tables::{row, schema};
-use magma_schemas::{Action, FailureClass, Feedback};
+use magma_schemas::{Action, FailureClass, Feedback, ToolCall};
 use serde_json::json;
 
 fn tmp(name: &str) -> std::path::PathBuf {
@@ -40,6 +41,7 @@ fn samples() -> Vec<Event> {
             seed: 99,
             stages: 4,
             spec: json!({"x": [1, 2]}),
+            tools: json!([{"type": "function", "function": {"name": "t"}}]),
         }),
         Event::StageStarted(StageStarted {
             run: run.clone(),
@@ -110,6 +112,26 @@ fn samples() -> Vec<Event> {
             stage_failure: Some(FailureClass::FormatFailure),
             model_call: None,
         }),
+        Event::ChatMessage(ChatMessageLogged {
+            run: run.clone(),
+            task: 2,
+            message: task_scoped_id(2, 0),
+            node: task_scoped_id(2, 0),
+            position: 0,
+            chat: ChatMessage::new("user", "hi"),
+        }),
+        Event::ChatMessage(ChatMessageLogged {
+            run: run.clone(),
+            task: 2,
+            message: task_scoped_id(2, 1),
+            node: task_scoped_id(2, 5),
+            position: 1,
+            chat: action_message(
+                &Action::Turn { text: "ok".into(), call: Some(ToolCall::new("t", json!({"b": 1, "a": "x"}))) },
+                "raw",
+                "call_0",
+            ),
+        }),
         Event::ModelCall(ModelCall {
             run: run.clone(),
             task: 2,
@@ -117,7 +139,8 @@ fn samples() -> Vec<Event> {
             node: task_scoped_id(2, 0),
             role: Role::Policy,
             model: "m".into(),
-            request: json!({"messages": [{"role": "user", "content": "hi"}]}),
+            messages: vec![task_scoped_id(2, 0), task_scoped_id(2, 1)],
+            request: json!({"model": "m", "n": 1}),
             response: "raw".into(),
             parsed: Some(json!({"kind": "turn"})),
             parse_error: None,

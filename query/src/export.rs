@@ -7,10 +7,12 @@
 //! - `prompt`: the messages the policy saw in the state (system message
 //!   with the tools as rendered to the policy, user instructions, earlier
 //!   assistant turns with their `tool_calls`, `tool` messages with the
-//!   feedback), taken from the request of the first policy call logged in
-//!   that state, or rebuilt by replay when the state has none;
+//!   feedback), the `chat_messages` the first policy call logged in that
+//!   state names (`model_calls.messages`), or rebuilt by replay when the
+//!   state has none;
 //! - `completion`: the selected assistant turn, one message;
-//! - `tools`: the OpenAI `tools` list (JSON schemas) as canonical JSON text;
+//! - `tools`: the OpenAI `tools` list (JSON schemas) as canonical JSON text,
+//!   the task's (`tasks.tools`);
 //! - lineage: run, task, stage, node, child, scenario, block, origin,
 //!   source, rollouts, successes, succ, intervention, prompt_call,
 //!   action_call: the events the row came from.
@@ -195,45 +197,74 @@ pub fn export_sft(
              ORDER BY s.task, s.node"
         ),
     )?;
-    // The first policy (or expert) call in each selected state: its request
-    // holds the messages and tools the policy saw there.
+    // The first policy (or expert) call in each selected state names the
+    // chat the policy saw there (`model_calls.messages`, ids into
+    // `chat_messages`).
     let calls = rows(
         session,
         &format!(
             "WITH first AS (
                  SELECT m.node, MIN(m.call) AS call FROM model_calls m
                  JOIN (SELECT DISTINCT node FROM selected WHERE run = {run_q}) s ON s.node = m.node
-                 WHERE m.run = {run_q} AND m.role IN ('policy', 'expert') GROUP BY m.node
+                 WHERE m.run = {run_q} AND m.role IN ('policy', 'expert') AND cardinality(m.messages) > 0
+                 GROUP BY m.node
+             ),
+             ids AS (
+                 SELECT f.node, f.call, cardinality(m.messages) AS n, unnest(m.messages) AS message FROM first f
+                 JOIN model_calls m ON m.run = {run_q} AND m.call = f.call
              )
-             SELECT f.node, f.call, m.request FROM first f
-             JOIN model_calls m ON m.run = {run_q} AND m.call = f.call"
+             SELECT i.node, i.call, i.n, i.message, c.position, c.role, c.content, c.tool_calls, c.tool_call_id
+             FROM ids i LEFT JOIN chat_messages c ON c.run = {run_q} AND c.message = i.message
+             ORDER BY i.node, c.position"
         ),
     )?;
-    let mut prompts: BTreeMap<i64, (i64, Value)> = BTreeMap::new();
+    let mut prompts: BTreeMap<i64, (i64, Vec<ChatMessage>)> = BTreeMap::new();
+    let mut expected: BTreeMap<i64, i64> = BTreeMap::new();
     for c in calls {
-        let (Some(node), Some(call), Some(req)) = (int(&c, "node"), int(&c, "call"), text(&c, "request")) else {
+        let (Some(node), Some(call), Some(n)) = (int(&c, "node"), int(&c, "call"), int(&c, "n")) else {
             continue;
         };
-        let req: Value =
-            serde_json::from_str(&req).map_err(|e| Error::Usage(format!("request of call {call}: {e}")))?;
-        prompts.insert(node, (call, req));
+        let message = int(&c, "message").unwrap_or(-1);
+        let (Some(role), Some(content)) = (text(&c, "role"), text(&c, "content")) else {
+            return Err(Error::Usage(format!(
+                "call {call} names chat message {message}, which the lake does not hold"
+            )));
+        };
+        let tool_calls = match text(&c, "tool_calls") {
+            Some(t) => serde_json::from_str(&t)
+                .map_err(|e| Error::Usage(format!("tool calls of chat message {message}: {e}")))?,
+            None => vec![],
+        };
+        let m = ChatMessage { role, content, tool_calls, tool_call_id: text(&c, "tool_call_id") };
+        prompts.entry(node).or_insert_with(|| (call, Vec::new())).1.push(m);
+        expected.insert(node, n);
     }
+    for (node, (call, msgs)) in &prompts {
+        if msgs.len() as i64 != expected[node] {
+            return Err(Error::Usage(format!(
+                "call {call} names {} chat messages, but the lake holds {} rows for them",
+                expected[node],
+                msgs.len()
+            )));
+        }
+    }
+    let tools: BTreeMap<i64, String> = rows(session, &format!("SELECT task, tools FROM tasks WHERE run = {run_q}"))?
+        .iter()
+        .filter_map(|r| Some((int(r, "task")?, text(r, "tools")?)))
+        .collect();
 
     let mut report = ExportReport { rows: 0, files: vec![], counts: BTreeMap::new(), replayed_prompts: 0 };
     let mut out_rows: Vec<Value> = Vec::with_capacity(selected.len());
     for r in &selected {
         let node = int(r, "node").expect("node");
-        let (prompt, tools, prompt_call) = match prompts.get(&node) {
-            Some((call, req)) => {
-                let msgs: Vec<ChatMessage> = serde_json::from_value(req["messages"].clone())
-                    .map_err(|e| Error::Usage(format!("messages of call {call}: {e}")))?;
-                (msgs, req["tools"].clone(), Some(*call))
-            }
+        let task = int(r, "task").expect("task");
+        let tools = tools.get(&task).ok_or_else(|| Error::Usage(format!("run {run:?} has no task {task}")))?;
+        let (prompt, prompt_call) = match prompts.get(&node) {
+            Some((call, msgs)) => (msgs.clone(), Some(*call)),
             None => {
                 let s = node_state(session.lake(), run, node as u64)?;
                 report.replayed_prompts += 1;
-                let tools: Vec<Value> = s.world.spec().surface_tools().iter().map(|t| t.json_schema()).collect();
-                (s.history, Value::Array(tools), None)
+                (s.history, None)
             }
         };
         let (action, raw) = action_of(r)?;
@@ -246,7 +277,7 @@ pub fn export_sft(
         out_rows.push(json!({
             "prompt": prompt.iter().map(message_value).collect::<Vec<_>>(),
             "completion": [message_value(&completion)],
-            "tools": canonical_json(&tools),
+            "tools": tools,
             "run": run,
             "task": int(r, "task"),
             "stage": int(r, "stage"),

@@ -82,6 +82,7 @@ pub fn sort_key(kind: EventKind) -> Option<&'static str> {
         EventKind::TaskStarted => Some("task"),
         EventKind::Node => Some("node"),
         EventKind::Transition => Some("child"),
+        EventKind::ChatMessage => Some("message"),
         EventKind::ModelCall => Some("call"),
         EventKind::Intervention => Some("intervention"),
         EventKind::Rollout => Some("rollout"),

@@ -3,6 +3,7 @@
 //! the plain-text `<tool_call>{...}</tool_call>` form Qwen-style templates
 //! emit: rendering and parsing.
 
+use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value, json};
 
@@ -10,7 +11,7 @@ use crate::{Action, Observation, ObservationEvent, ToolCall, ToolSpec, canonical
 
 pub const SYSTEM_PROMPT: &str = "You are the task-level controller of a robot. Each turn, answer with a short text for the user and at most one tool call. A turn without a tool call ends your answer to the current request. Follow every rule the user has given, react to tool feedback, and refuse or ask when a request cannot be done.";
 
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, JsonSchema)]
 pub struct ChatToolCall {
     pub id: String,
     #[serde(rename = "type")]
@@ -18,14 +19,14 @@ pub struct ChatToolCall {
     pub function: ChatFunction,
 }
 
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, JsonSchema)]
 pub struct ChatFunction {
     pub name: String,
     /// JSON text, in canonical form (sorted keys).
     pub arguments: String,
 }
 
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, JsonSchema)]
 pub struct ChatMessage {
     pub role: String,
     pub content: String,

@@ -9,11 +9,12 @@ use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
+use crate::chat::ChatMessage;
 use crate::{Action, FailureClass, Feedback, ToolCall};
 
 /// Version of the event schemas; stored in `lake.json`, `run.json` and
 /// every channel's metadata.
-pub const EVENTS_VERSION: u32 = 1;
+pub const EVENTS_VERSION: u32 = 2;
 
 /// Nanoseconds of the deterministic clock's origin (2026-01-01T00:00:00Z).
 pub const LOG_EPOCH_NS: u64 = 1_767_225_600_000_000_000;
@@ -127,6 +128,8 @@ pub struct TaskStarted {
     pub stages: u32,
     /// The full generated spec, randomized interface and seed included.
     pub spec: Value,
+    /// The tools the policy is given, as chat-completions function schemas.
+    pub tools: Value,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize, JsonSchema)]
@@ -197,7 +200,13 @@ pub struct ModelCall {
     pub node: u64,
     pub role: Role,
     pub model: String,
-    /// The request messages (OpenAI chat format).
+    /// The chat the call was about, as `chat_message` ids in conversation
+    /// order (empty for calls that are not about the policy's chat: the
+    /// coach's and SimUser's). Each message is logged once per task, by the
+    /// node whose step appended it, so a call costs its ids, not its chat.
+    pub messages: Vec<u64>,
+    /// The rest of the request: for a served model, what went over the wire
+    /// (URL, body, every attempt); for a stand-in, its parameters.
     pub request: Value,
     /// The raw response text, kept whole.
     pub response: String,
@@ -208,6 +217,26 @@ pub struct ModelCall {
     pub latency_ms: f64,
     pub prompt_tokens: Option<u32>,
     pub completion_tokens: Option<u32>,
+}
+
+/// One message of the policy's chat (OpenAI chat-completions shape), logged
+/// once, when a step (or the task's start) appends it; a model call names
+/// the messages it was about by id (`ModelCall::messages`). Conversations
+/// in a tree are root paths, so a message has one position in every
+/// conversation that holds it.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct ChatMessageLogged {
+    pub run: String,
+    pub task: u32,
+    pub message: u64,
+    /// The node whose state the message first describes (the root for the
+    /// system message and the first instruction; else the child of the step
+    /// that appended it).
+    pub node: u64,
+    /// Index in every conversation that holds it (0: the system message).
+    pub position: u32,
+    #[serde(flatten)]
+    pub chat: ChatMessage,
 }
 
 /// The kind of a coach candidate.
@@ -281,6 +310,7 @@ pub enum Event {
     StageStarted(StageStarted),
     Node(Node),
     Transition(Transition),
+    ChatMessage(ChatMessageLogged),
     ModelCall(ModelCall),
     Intervention(Intervention),
     Rollout(Rollout),
@@ -295,6 +325,7 @@ pub enum EventKind {
     StageStarted,
     Node,
     Transition,
+    ChatMessage,
     ModelCall,
     Intervention,
     Rollout,
@@ -302,12 +333,13 @@ pub enum EventKind {
 }
 
 impl EventKind {
-    pub const ALL: [EventKind; 9] = [
+    pub const ALL: [EventKind; 10] = [
         EventKind::RunStarted,
         EventKind::TaskStarted,
         EventKind::StageStarted,
         EventKind::Node,
         EventKind::Transition,
+        EventKind::ChatMessage,
         EventKind::ModelCall,
         EventKind::Intervention,
         EventKind::Rollout,
@@ -322,6 +354,7 @@ impl EventKind {
             EventKind::StageStarted => "stage_started",
             EventKind::Node => "node",
             EventKind::Transition => "transition",
+            EventKind::ChatMessage => "chat_message",
             EventKind::ModelCall => "model_call",
             EventKind::Intervention => "intervention",
             EventKind::Rollout => "rollout",
@@ -342,6 +375,7 @@ impl EventKind {
             EventKind::StageStarted => "stages",
             EventKind::Node => "nodes",
             EventKind::Transition => "transitions",
+            EventKind::ChatMessage => "chat_messages",
             EventKind::ModelCall => "model_calls",
             EventKind::Intervention => "interventions",
             EventKind::Rollout => "rollouts",
@@ -365,6 +399,7 @@ impl EventKind {
             EventKind::StageStarted => schemars::schema_for!(StageStarted),
             EventKind::Node => schemars::schema_for!(Node),
             EventKind::Transition => schemars::schema_for!(Transition),
+            EventKind::ChatMessage => schemars::schema_for!(ChatMessageLogged),
             EventKind::ModelCall => schemars::schema_for!(ModelCall),
             EventKind::Intervention => schemars::schema_for!(Intervention),
             EventKind::Rollout => schemars::schema_for!(Rollout),
@@ -382,6 +417,7 @@ impl Event {
             Event::StageStarted(_) => EventKind::StageStarted,
             Event::Node(_) => EventKind::Node,
             Event::Transition(_) => EventKind::Transition,
+            Event::ChatMessage(_) => EventKind::ChatMessage,
             Event::ModelCall(_) => EventKind::ModelCall,
             Event::Intervention(_) => EventKind::Intervention,
             Event::Rollout(_) => EventKind::Rollout,
@@ -406,6 +442,7 @@ impl Event {
             Event::StageStarted(e) => serde_json::to_writer(w, e),
             Event::Node(e) => serde_json::to_writer(w, e),
             Event::Transition(e) => serde_json::to_writer(w, e),
+            Event::ChatMessage(e) => serde_json::to_writer(w, e),
             Event::ModelCall(e) => serde_json::to_writer(w, e),
             Event::Intervention(e) => serde_json::to_writer(w, e),
             Event::Rollout(e) => serde_json::to_writer(w, e),
@@ -422,6 +459,7 @@ impl Event {
             EventKind::StageStarted => Event::StageStarted(serde_json::from_slice(data)?),
             EventKind::Node => Event::Node(serde_json::from_slice(data)?),
             EventKind::Transition => Event::Transition(serde_json::from_slice(data)?),
+            EventKind::ChatMessage => Event::ChatMessage(serde_json::from_slice(data)?),
             EventKind::ModelCall => Event::ModelCall(serde_json::from_slice(data)?),
             EventKind::Intervention => Event::Intervention(serde_json::from_slice(data)?),
             EventKind::Rollout => Event::Rollout(serde_json::from_slice(data)?),
@@ -436,6 +474,7 @@ impl Event {
             Event::StageStarted(e) => &e.run,
             Event::Node(e) => &e.run,
             Event::Transition(e) => &e.run,
+            Event::ChatMessage(e) => &e.run,
             Event::ModelCall(e) => &e.run,
             Event::Intervention(e) => &e.run,
             Event::Rollout(e) => &e.run,

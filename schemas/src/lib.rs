@@ -16,8 +16,11 @@ use serde::{Deserialize, Serialize};
 
 /// Version of the task-spec, event and table formats. Bumped on any change
 /// that would make an old lake replay or read differently. 2: the binary
-/// state hash (2026-12-16) and the transitions' `action_digest` column.
-pub const FORMAT_VERSION: u32 = 2;
+/// state hash (2026-12-16) and the transitions' `action_digest` column. 3:
+/// the `chat_messages` table, logged once per message, which model calls
+/// name by id (`model_calls.messages`) instead of carrying their chat; the
+/// tasks' `tools`.
+pub const FORMAT_VERSION: u32 = 3;
 
 /// The seven scenarios of the paper's Appendix "Scenario Definitions".
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]

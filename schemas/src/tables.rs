@@ -25,6 +25,8 @@ pub enum Cell {
     Ts(i64),
     /// A fixed-width binary value (`action_digest`).
     Bytes(Vec<u8>),
+    /// A list of ids (`model_calls.messages`).
+    Ids(Vec<i64>),
     Null,
 }
 
@@ -46,6 +48,8 @@ pub trait RowSink {
     fn bytes(&mut self, x: &[u8]);
     /// A string cell whose UTF-8 text `write` appends to the buffer it is given.
     fn text(&mut self, write: impl FnOnce(&mut Vec<u8>));
+    /// A list-of-ids cell.
+    fn ids(&mut self, ids: &[u64]);
 
     fn opt_str(&mut self, s: Option<&str>) {
         match s {
@@ -102,6 +106,9 @@ impl RowSink for Vec<Cell> {
     fn bytes(&mut self, x: &[u8]) {
         self.push(Cell::Bytes(x.to_vec()))
     }
+    fn ids(&mut self, ids: &[u64]) {
+        self.push(Cell::Ids(ids.iter().map(|&x| x as i64).collect()))
+    }
     fn text(&mut self, write: impl FnOnce(&mut Vec<u8>)) {
         let mut buf = Vec::new();
         write(&mut buf);
@@ -115,6 +122,11 @@ fn ts() -> DataType {
 
 fn f(name: &str, ty: DataType, nullable: bool) -> Field {
     Field::new(name, ty, nullable)
+}
+
+/// The type of a list-of-ids column: 64-bit ids, no null element.
+pub fn ids_type() -> DataType {
+    DataType::List(Arc::new(Field::new("item", DataType::Int64, false)))
 }
 
 /// Bytes of a transition's `action_digest`.
@@ -185,6 +197,7 @@ pub fn schema(kind: EventKind) -> Arc<Schema> {
             f("seed", I64, false),
             f("stages", I32, false),
             f("spec", S, false),
+            f("tools", S, false),
         ],
         EventKind::StageStarted => vec![
             f("stage", I32, false),
@@ -226,11 +239,21 @@ pub fn schema(kind: EventKind) -> Arc<Schema> {
             f("stage_failure", S, true),
             f("model_call", I64, true),
         ],
+        EventKind::ChatMessage => vec![
+            f("message", I64, false),
+            f("node", I64, false),
+            f("position", I32, false),
+            f("role", S, false),
+            f("content", S, false),
+            f("tool_calls", S, true),
+            f("tool_call_id", S, true),
+        ],
         EventKind::ModelCall => vec![
             f("call", I64, false),
             f("node", I64, false),
             f("role", S, false),
             f("model", S, false),
+            f("messages", ids_type(), false),
             f("request", S, false),
             f("response", S, false),
             f("parsed", S, true),
@@ -307,6 +330,7 @@ pub fn write_row(event: &Event, log_time_ns: u64, out: &mut impl RowSink) {
             out.i64(e.seed as i64);
             out.i32(e.stages as i32);
             out.json(&e.spec);
+            out.json(&e.tools);
         }
         Event::StageStarted(e) => {
             out.i32(e.task as i32);
@@ -372,12 +396,27 @@ pub fn write_row(event: &Event, log_time_ns: u64, out: &mut impl RowSink) {
             out.opt_str(class(e.stage_failure));
             out.opt_i64(e.model_call);
         }
+        Event::ChatMessage(e) => {
+            out.i32(e.task as i32);
+            out.i64(e.message as i64);
+            out.i64(e.node as i64);
+            out.i32(e.position as i32);
+            out.str(&e.chat.role);
+            out.str(&e.chat.content);
+            if e.chat.tool_calls.is_empty() {
+                out.null();
+            } else {
+                out.json(&serde_json::to_value(&e.chat.tool_calls).expect("tool calls"));
+            }
+            out.opt_str(e.chat.tool_call_id.as_deref());
+        }
         Event::ModelCall(e) => {
             out.i32(e.task as i32);
             out.i64(e.call as i64);
             out.i64(e.node as i64);
             out.str(e.role.name());
             out.str(&e.model);
+            out.ids(&e.messages);
             out.json(&e.request);
             out.str(&e.response);
             match &e.parsed {

@@ -567,3 +567,37 @@ fn smoke_with_a_real_small_model() {
         calls.iter().filter(|c| c.parse_error.is_some()).count()
     );
 }
+
+#[test]
+fn a_served_run_exports_the_chat_its_policy_was_sent() {
+    let seen = std::sync::Mutex::new(BTreeMap::new());
+    let stub = Stub::start(move |_, body| mixed(body, &seen));
+    let lake = scratch("served-export");
+    let spec = format!("openai:{}#stub-model", stub.base_url());
+    let l = lake.to_str().unwrap();
+    let r = magma(&["gen", "--lake", l, "--run", "p", "--collector", "rollout", "--tasks", "21", "--policy", &spec]);
+    assert_eq!(r.code, 0, "{r:?}");
+    let out = lake.join("sft");
+    let r = magma(&["export", "sft", "--lake", l, "--run", "p", "--out", out.to_str().unwrap(), "--format", "jsonl"]);
+    assert_eq!(r.code, 0, "{r:?}");
+    let bytes = std::fs::read(out.join("data/train-00000-of-00001.jsonl.zst")).unwrap();
+    let text = String::from_utf8(zstd::decode_all(&bytes[..]).unwrap()).unwrap();
+    let rows: Vec<Value> = text.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let events = run_events(&lake, "p");
+    let calls: BTreeMap<u64, _> = policy_calls(&events).into_iter().map(|c| (c.call, c)).collect();
+    let mut checked = 0;
+    for row in &rows {
+        let Some(call) = row["prompt_call"].as_u64() else { continue };
+        // The body as it went over the wire, system prompt included.
+        let sent = calls[&call].request["body"]["messages"].as_array().unwrap();
+        let prompt = row["prompt"].as_array().unwrap();
+        assert_eq!(prompt.len(), sent.len(), "call {call}");
+        for (p, s) in prompt.iter().zip(sent) {
+            assert_eq!(p["role"], s["role"], "call {call}");
+            assert_eq!(p["content"], s["content"], "call {call}");
+            assert_eq!(p["tool_calls"].as_array().map_or(0, Vec::len), s["tool_calls"].as_array().map_or(0, Vec::len));
+        }
+        checked += 1;
+    }
+    assert!(checked >= 5, "{checked} of {} rows have a prompt call", rows.len());
+}

@@ -200,7 +200,7 @@ fn query_formats_table_csv_and_json() {
     let j = run(BIN, &["query", "--lake", l, "--format", "json", sql]);
     assert_eq!(j.stdout.trim(), r#"[{"run":"r","tasks":21}]"#);
     let e = run(BIN, &["query", "--lake", l, "--format", "csv", "SELECT * FROM tasks WHERE false"]);
-    assert!(e.stdout.starts_with("task,scenario,block,seed,stages,spec,log_time,run\n"), "{}", e.stdout);
+    assert!(e.stdout.starts_with("task,scenario,block,seed,stages,spec,tools,log_time,run\n"), "{}", e.stdout);
 }
 
 #[test]
@@ -210,14 +210,14 @@ fn a_sort_beyond_the_memory_limit_spills_and_gives_the_same_rows() {
     let plan = workspace_root().join("bench/plans/symbolic.toml");
     let r = run(BIN, &["gen", "--lake", l, "--run", "r", "--collector", "rollout", "--plan", plan.to_str().unwrap()]);
     assert_eq!(r.code, 0, "{r:?}");
-    // About 2 MB of requests to sort, on one partition, under a limit of
+    // About a megabyte of chat text to sort, on one partition, under a limit of
     // 1.7 times their size: the sort must spill, and still return every row
     // in order. (Two partitions need more: their merge holds a batch of
     // each; DataFusion's external sort of wide strings is fragile near the
     // limit, apache/datafusion#12136.)
-    let bytes = query_json(BIN, l, "SELECT SUM(LENGTH(request)) AS n FROM model_calls")[0]["n"].as_u64().unwrap();
+    let bytes = query_json(BIN, l, "SELECT SUM(LENGTH(content)) AS n FROM chat_messages")[0]["n"].as_u64().unwrap();
     let limit = (bytes * 17 / 10).to_string();
-    let sql = "SELECT call, request FROM model_calls ORDER BY request, call";
+    let sql = "SELECT message, content FROM chat_messages ORDER BY content, message";
     let free = run(BIN, &["query", "--lake", l, "--format", "csv", sql]);
     let tight = run(BIN, &["query", "--lake", l, "--format", "csv", "--threads", "1", "--memory-limit", &limit, sql]);
     assert_eq!(tight.code, 0, "{tight:?}");

@@ -50,6 +50,7 @@ impl TaskBuilder {
             seed: task as u64,
             stages,
             spec: json!({}),
+            tools: json!([]),
         }));
         b.events.push(Event::Node(Node {
             run: run.into(),
@@ -129,7 +130,8 @@ impl TaskBuilder {
             node: id(self.task, node),
             role,
             model: model.into(),
-            request: json!({"messages": []}),
+            messages: vec![],
+            request: json!({}),
             response: String::new(),
             parsed: None,
             parse_error: None,

@@ -371,7 +371,8 @@ pub fn diagnosis_request(model: &str, stage: &FailedStage<'_>) -> Value {
     })
 }
 
-/// What `q_corr` is given, as logged.
+/// What `q_corr` is given, as logged; the tools it is also given are the
+/// task's (`tasks.tools`), not repeated here.
 pub fn correction_request(model: &str, stage: &FailedStage<'_>, diagnosis: &Diagnosis) -> Value {
     let l = (diagnosis.step as usize).min(stage.steps.len() - 1);
     let s = &stage.steps[l];
@@ -383,7 +384,6 @@ pub fn correction_request(model: &str, stage: &FailedStage<'_>, diagnosis: &Diag
         "action": s.action,
         "feedback": s.outcome.feedback,
         "privileged": s.parent.world.latent(),
-        "tools": stage.tools.iter().map(ToolSpec::json_schema).collect::<Vec<_>>(),
     })
 }
 

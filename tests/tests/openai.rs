@@ -215,15 +215,24 @@ fn no_file_contains(dir: &Path, needle: &str) {
     }
 }
 
-#[test]
-fn gen_with_a_served_policy_logs_every_request_and_never_the_key() {
+/// Run `p` of a fresh lake `name`: the rollout collector over 21 tasks with
+/// a policy served by a stub answering `mixed`. The stub (still up), the
+/// lake and the policy spec.
+fn served_rollout_run(name: &str) -> (Stub, std::path::PathBuf, String) {
     let seen = std::sync::Mutex::new(BTreeMap::new());
     let stub = Stub::start(move |_, body| mixed(body, &seen));
-    let lake = scratch("policy");
+    let lake = scratch(name);
     let spec = format!("openai:{}#stub-model", stub.base_url());
     let l = lake.to_str().unwrap();
     let r = magma(&["gen", "--lake", l, "--run", "p", "--collector", "rollout", "--tasks", "21", "--policy", &spec]);
     assert_eq!(r.code, 0, "{r:?}");
+    (stub, lake, spec)
+}
+
+#[test]
+fn gen_with_a_served_policy_logs_every_request_and_never_the_key() {
+    let (stub, lake, spec) = served_rollout_run("policy");
+    let l = lake.to_str().unwrap();
     let events = run_events(&lake, "p");
     let calls = policy_calls(&events);
     assert!(calls.len() >= 7, "{} calls", calls.len());
@@ -570,13 +579,8 @@ fn smoke_with_a_real_small_model() {
 
 #[test]
 fn a_served_run_exports_the_chat_its_policy_was_sent() {
-    let seen = std::sync::Mutex::new(BTreeMap::new());
-    let stub = Stub::start(move |_, body| mixed(body, &seen));
-    let lake = scratch("served-export");
-    let spec = format!("openai:{}#stub-model", stub.base_url());
+    let (_stub, lake, _) = served_rollout_run("served-export");
     let l = lake.to_str().unwrap();
-    let r = magma(&["gen", "--lake", l, "--run", "p", "--collector", "rollout", "--tasks", "21", "--policy", &spec]);
-    assert_eq!(r.code, 0, "{r:?}");
     let out = lake.join("sft");
     let r = magma(&["export", "sft", "--lake", l, "--run", "p", "--out", out.to_str().unwrap(), "--format", "jsonl"]);
     assert_eq!(r.code, 0, "{r:?}");

@@ -528,7 +528,13 @@ fn run(cli: Cli) -> Result<()> {
                     v.nodes
                 );
             }
-            println!("run {run}: {} nodes of {} tasks replayed; every state hash matches the log", v.nodes, v.tasks);
+            if let Some((node, position)) = v.chat_mismatch {
+                bail!("node {node}: the logged chat differs from the replayed one at position {position}");
+            }
+            println!(
+                "run {run}: {} nodes of {} tasks replayed; every state hash matches the log, and so do all {} chat messages",
+                v.nodes, v.tasks, v.messages
+            );
             Ok(())
         }
     }
@@ -708,7 +714,15 @@ fn demo(lake_dir: &Path, out: &Path, tasks: u64) -> Result<()> {
         if let Some((node, logged, got)) = v.mismatch {
             bail!("replay verify {run}: node {node} replayed to {got}, logged {logged}");
         }
-        println!("   replay verify {run:<15} {:>6} nodes, every state hash matches the log", v.nodes);
+        if let Some((node, position)) = v.chat_mismatch {
+            bail!(
+                "replay verify {run}: node {node}: the logged chat differs from the replayed one at position {position}"
+            );
+        }
+        println!(
+            "   replay verify {run:<15} {:>6} nodes, every state hash matches the log, and every chat message",
+            v.nodes
+        );
     }
 
     println!("\n4. metrics (SQL over the lake): the paper's Table 2 for the three runs\n");

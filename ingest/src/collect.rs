@@ -11,7 +11,7 @@ use std::sync::Arc;
 use magma_replay::episode::{StageVerdict, StepOutcome};
 use magma_replay::rng::derive_seed;
 use magma_replay::{TaskSpec, World};
-use magma_schemas::chat::{ChatMessage, action_message, observation_message, system_message};
+use magma_schemas::chat::{ChatMessage, root_messages, step_messages};
 use magma_schemas::events::{
     ChatMessageLogged, Event, ModelCall, Node, Origin, Role, Rollout, RolloutEdge, StageStarted, TaskStarted,
     Transition,
@@ -114,10 +114,9 @@ impl<'r, 's> TaskRun<'r, 's> {
             state_hash: hash,
             origin: Origin::Root,
         }))?;
+        let obs = self.realize(world.instruction_observation(), &world, id)?;
         let mut root = NodeRef { id, world, depth: 0, messages: vec![], message_ids: vec![] };
-        self.append_message(&mut root, system_message(&self.tools))?;
-        let obs = self.realize(root.world.instruction_observation(), &root.world, id)?;
-        if let Some(m) = observation_message(&obs, None) {
+        for m in root_messages(&self.tools, &obs) {
             self.append_message(&mut root, m)?;
         }
         self.stage_started(&root)?;
@@ -232,8 +231,8 @@ impl<'r, 's> TaskRun<'r, 's> {
             model_call,
         }))?;
         self.stats.transitions += 1;
-        let call_id = format!("call_{}", node.depth);
         let obs = self.realize(world.observation_after(&outcome), &world, id)?;
+        let new = step_messages(action, raw, node.depth, &obs, outcome.closed.is_some());
         let mut child = NodeRef {
             id,
             world,
@@ -241,9 +240,7 @@ impl<'r, 's> TaskRun<'r, 's> {
             messages: node.messages.clone(),
             message_ids: node.message_ids.clone(),
         };
-        self.append_message(&mut child, action_message(action, raw, &call_id))?;
-        let tool_turn = action.tool_call().is_some() && outcome.closed.is_none();
-        if let Some(m) = observation_message(&obs, tool_turn.then_some(call_id.as_str())) {
+        for m in new {
             self.append_message(&mut child, m)?;
         }
         Ok((child, outcome))

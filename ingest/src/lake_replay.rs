@@ -9,8 +9,8 @@ use std::path::PathBuf;
 use std::sync::Arc;
 
 use magma_replay::{TaskSpec, World};
-use magma_schemas::chat::{ChatMessage, action_message, observation_message, system_message};
-use magma_schemas::events::{Event, Node, Transition, task_of_id, task_time_range};
+use magma_schemas::chat::{ChatMessage, root_messages, step_messages};
+use magma_schemas::events::{ChatMessageLogged, Event, Node, Role, Transition, task_of_id, task_time_range};
 use magma_schemas::{Observation, ObservationEvent};
 
 use crate::error::{Error, Result};
@@ -23,8 +23,12 @@ pub struct TaskLog {
     pub nodes: BTreeMap<u64, Node>,
     /// child -> the transition that produced it
     pub transitions: BTreeMap<u64, Transition>,
-    /// The instruction each stage's policy read (SimUser's realization).
+    /// The instruction each stage's policy read (SimUser's realization:
+    /// the stage's start event, or SimUser's logged answer for a stage no
+    /// branch started).
     pub instructions: BTreeMap<u32, String>,
+    /// node -> the chat messages logged by it, in log order
+    pub chat: BTreeMap<u64, Vec<ChatMessageLogged>>,
 }
 
 impl TaskLog {
@@ -33,6 +37,7 @@ impl TaskLog {
         let mut nodes = BTreeMap::new();
         let mut transitions = BTreeMap::new();
         let mut instructions = BTreeMap::new();
+        let mut chat: BTreeMap<u64, Vec<ChatMessageLogged>> = BTreeMap::new();
         for (_, e) in events {
             match e {
                 Event::TaskStarted(t) if t.task == task => {
@@ -49,11 +54,22 @@ impl TaskLog {
                 Event::StageStarted(s) if s.task == task => {
                     instructions.insert(s.stage, s.instruction);
                 }
+                // A stage no branch started (its predecessor only failed)
+                // still has its realization in the chat of the failed
+                // branch's last state: it is SimUser's call's answer.
+                Event::ModelCall(m) if m.task == task && m.role == Role::Simuser => {
+                    let realized =
+                        m.parsed.as_ref().and_then(|p| Some((p["stage"].as_u64()?, p["instruction"].as_str()?)));
+                    if let Some((stage, text)) = realized {
+                        instructions.entry(stage as u32).or_insert_with(|| text.to_string());
+                    }
+                }
+                Event::ChatMessage(m) if m.task == task => chat.entry(m.node).or_default().push(m),
                 _ => {}
             }
         }
         let spec = spec.ok_or_else(|| Error::corrupt(path, format!("task {task} has no task_started event")))?;
-        Ok(TaskLog { spec, nodes, transitions, instructions })
+        Ok(TaskLog { spec, nodes, transitions, instructions, chat })
     }
 
     /// The observation with its instruction as the policy read it.
@@ -135,16 +151,12 @@ pub fn node_state(lake: &Lake, run: &str, node: u64) -> Result<NodeState> {
     let log = task_log(lake, run, task)?;
     let n = log.nodes.get(&node).cloned().ok_or_else(|| Error::Usage(format!("run {run:?} has no node {node}")))?;
     let mut world = World::new(log.spec.clone());
-    let mut history = vec![system_message(&log.spec.surface_tools())];
     let mut observation = log.as_read(world.instruction_observation());
-    history.extend(observation_message(&observation, None));
+    let mut history = root_messages(&log.spec.surface_tools(), &observation);
     for (i, t) in log.path(node)?.into_iter().enumerate() {
         let out = world.step(&t.action);
-        let call_id = format!("call_{i}");
-        history.push(action_message(&t.action, &t.raw, &call_id));
         observation = log.as_read(world.observation_after(&out));
-        let tool_turn = t.action.tool_call().is_some() && out.closed.is_none();
-        history.extend(observation_message(&observation, tool_turn.then_some(call_id.as_str())));
+        history.extend(step_messages(&t.action, &t.raw, i as u32, &observation, out.closed.is_some()));
     }
     let replayed_hash = world.hash().hex();
     Ok(NodeState { node: n, world, observation, history, replayed_hash })
@@ -157,6 +169,22 @@ pub struct Verified {
     pub nodes: u64,
     /// The first node whose replayed hash differs: (node, logged, replayed).
     pub mismatch: Option<(u64, String, String)>,
+    /// Chat messages compared with the replayed chat.
+    pub messages: u64,
+    /// The first node whose logged chat differs from the replayed one:
+    /// (node, the position in the chat of the first difference).
+    pub chat_mismatch: Option<(u64, u32)>,
+}
+
+/// The first position at which the chat logged by `node` differs from
+/// `want`, the messages replay appends after the first `base`.
+fn chat_differs(log: &TaskLog, node: u64, base: u32, want: &[ChatMessage]) -> Option<u32> {
+    let got = log.chat.get(&node).map(Vec::as_slice).unwrap_or(&[]);
+    (0..got.len().max(want.len())).find_map(|i| {
+        let same =
+            matches!((got.get(i), want.get(i)), (Some(g), Some(w)) if g.position == base + i as u32 && g.chat == *w);
+        (!same).then_some(base + i as u32)
+    })
 }
 
 /// Replays every node of `run` (each tree walked once, cloning at branch
@@ -200,21 +228,36 @@ pub fn verify(lake: &Lake, run: &str) -> Result<Verified> {
                 children.entry(t.node).or_default().push(t);
             }
             let roots: Vec<&Node> = log.nodes.values().filter(|n| n.parent.is_none()).collect();
+            let tools = log.spec.surface_tools();
             for root in roots {
                 let w = World::new(log.spec.clone());
-                let mut stack = vec![(root.node, w)];
-                while let Some((id, w)) = stack.pop() {
+                let chat = root_messages(&tools, &log.as_read(w.instruction_observation()));
+                if let Some(p) = chat_differs(&log, root.node, 0, &chat) {
+                    out.chat_mismatch = Some((root.node, p));
+                    return Ok(out);
+                }
+                out.messages += chat.len() as u64;
+                // (node, its state, the length of its chat)
+                let mut stack = vec![(root.node, w, chat.len() as u32)];
+                while let Some((id, w, len)) = stack.pop() {
                     out.nodes += 1;
-                    let logged = &log.nodes[&id].state_hash;
+                    let node = &log.nodes[&id];
                     let got = w.hash().hex();
-                    if *logged != got {
-                        out.mismatch = Some((id, logged.clone(), got));
+                    if node.state_hash != got {
+                        out.mismatch = Some((id, node.state_hash.clone(), got));
                         return Ok(out);
                     }
                     for t in children.get(&id).map(Vec::as_slice).unwrap_or(&[]) {
                         let mut next = w.clone();
-                        next.step(&t.action);
-                        stack.push((t.child, next));
+                        let outcome = next.step(&t.action);
+                        let obs = log.as_read(next.observation_after(&outcome));
+                        let new = step_messages(&t.action, &t.raw, node.depth, &obs, outcome.closed.is_some());
+                        if let Some(p) = chat_differs(&log, t.child, len, &new) {
+                            out.chat_mismatch = Some((t.child, p));
+                            return Ok(out);
+                        }
+                        out.messages += new.len() as u64;
+                        stack.push((t.child, next, len + new.len() as u32));
                     }
                 }
             }

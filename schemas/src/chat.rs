@@ -78,6 +78,26 @@ pub fn observation_message(obs: &Observation, call_id: Option<&str>) -> Option<C
     }
 }
 
+/// The chat of a task's root state: the system message, then the first
+/// instruction as the policy observes it (`obs`).
+pub fn root_messages(tools: &[ToolSpec], obs: &Observation) -> Vec<ChatMessage> {
+    let mut out = vec![system_message(tools)];
+    out.extend(observation_message(obs, None));
+    out
+}
+
+/// The messages a step from a state at `depth` appends to the chat: the
+/// assistant turn of `action` (its tool call gets id `call_{depth}`), then
+/// what the policy observes after it (`obs`): a tool turn answering the
+/// call, or a user turn when the action made no call or closed its stage.
+pub fn step_messages(action: &Action, raw: &str, depth: u32, obs: &Observation, closed: bool) -> Vec<ChatMessage> {
+    let call_id = format!("call_{depth}");
+    let mut out = vec![action_message(action, raw, &call_id)];
+    let tool_turn = action.tool_call().is_some() && !closed;
+    out.extend(observation_message(obs, tool_turn.then_some(call_id.as_str())));
+    out
+}
+
 /// The assistant turn of an action; tool calls get id `call_id`.
 pub fn action_message(action: &Action, raw: &str, call_id: &str) -> ChatMessage {
     match action {

@@ -27,13 +27,11 @@
 //! unknown node or a node whose task is finished is a usage error.
 
 use std::collections::{BTreeMap, BTreeSet};
-use std::sync::Arc;
 
+use magma_replay::World;
 use magma_replay::rng::derive_seed;
-use magma_replay::{TaskSpec, World};
 use magma_schemas::canonical_json;
-use magma_schemas::chat::ChatMessage;
-use magma_schemas::events::{Event, Transition, task_of_id};
+use magma_schemas::events::{Event, task_of_id};
 use serde_json::{Value, json};
 
 use crate::batch::BatchWriter;
@@ -41,7 +39,7 @@ use crate::coach::parse_coach;
 use crate::collect::{NodeRef, TaskRun};
 use crate::error::{Error, Result};
 use crate::lake::Lake;
-use crate::lake_replay::task_events;
+use crate::lake_replay::{TaskLog, task_events};
 use crate::magma_gen::{BRANCHING_MAX, LoggedStep, extend_node, tried_key};
 use crate::policy::parse_policy;
 use crate::record::{Recorder, Used};
@@ -58,62 +56,41 @@ pub struct Extended {
     pub interventions: u64,
 }
 
-/// One task's logged events, indexed for extension.
+/// One task's logged events, indexed for extension: what replay reads
+/// (`TaskLog`), plus how much of the task's sequences they use and which
+/// nodes start a stage.
 struct Logged {
-    spec: Arc<TaskSpec>,
-    events: Vec<(u64, Event)>,
-    /// child -> the transition that produced it
-    transitions: BTreeMap<u64, Transition>,
-    hashes: BTreeMap<u64, String>,
+    log: TaskLog,
+    used: Used,
     stage_starts: BTreeSet<u64>,
-    /// node -> the chat messages its state appended: (position, id, message)
-    messages: BTreeMap<u64, Vec<(u32, u64, ChatMessage)>>,
 }
 
 fn logged(lake: &Lake, run: &str, task: u32) -> Result<Logged> {
     let (path, events) = task_events(lake, run, task)?;
-    let mut spec = None;
-    let mut transitions = BTreeMap::new();
-    let mut hashes = BTreeMap::new();
-    let mut stage_starts = BTreeSet::new();
-    let mut messages: BTreeMap<u64, Vec<(u32, u64, ChatMessage)>> = BTreeMap::new();
-    for (_, e) in &events {
-        match e {
-            Event::TaskStarted(t) => {
-                let s: TaskSpec = serde_json::from_value(t.spec.clone())
-                    .map_err(|e| Error::corrupt(&path, format!("task {task}: bad spec: {e}")))?;
-                spec = Some(Arc::new(s));
-            }
-            Event::Node(n) => {
-                hashes.insert(n.node, n.state_hash.clone());
-            }
-            Event::Transition(t) => {
-                transitions.insert(t.child, t.clone());
-            }
-            Event::StageStarted(s) => {
-                stage_starts.insert(s.node);
-            }
-            Event::ChatMessage(m) => {
-                messages.entry(m.node).or_default().push((m.position, m.message, m.chat.clone()));
-            }
-            _ => {}
-        }
-    }
-    let spec = spec.ok_or_else(|| Error::corrupt(&path, format!("task {task} has no task_started event")))?;
-    Ok(Logged { spec, events, transitions, hashes, stage_starts, messages })
+    let used = Used::of(task, &events);
+    let stage_starts = events
+        .iter()
+        .filter_map(|(_, e)| match e {
+            Event::StageStarted(s) => Some(s.node),
+            _ => None,
+        })
+        .collect();
+    Ok(Logged { log: TaskLog::from_events(&path, task, events)?, used, stage_starts })
 }
 
 /// Appends the chat messages `node`'s state appended, as logged, to `at`.
-fn logged_messages(log: &Logged, node: u64, at: &mut NodeRef) -> Result<()> {
-    for (position, id, m) in log.messages.get(&node).into_iter().flatten() {
-        if *position as usize != at.messages.len() {
+fn logged_messages(log: &TaskLog, node: u64, at: &mut NodeRef) -> Result<()> {
+    for m in log.chat.get(&node).into_iter().flatten() {
+        if m.position as usize != at.messages.len() {
             return Err(Error::Usage(format!(
-                "node {node}: logged chat message {id} is at position {position}, not {}",
+                "node {node}: logged chat message {} is at position {}, not {}",
+                m.message,
+                m.position,
                 at.messages.len()
             )));
         }
-        at.messages.push(m.clone());
-        at.message_ids.push(*id);
+        at.messages.push(m.chat.clone());
+        at.message_ids.push(m.message);
     }
     Ok(())
 }
@@ -121,26 +98,18 @@ fn logged_messages(log: &Logged, node: u64, at: &mut NodeRef) -> Result<()> {
 /// The states from the task's root to `node` rebuilt by replay (hashes
 /// checked), with the chat the policy saw as logged, as the steps of
 /// `node`'s stage and the node itself.
-fn path_to(log: &Logged, node: u64) -> Result<(Vec<LoggedStep>, NodeRef)> {
-    let mut chain = Vec::new();
-    let mut cur = node;
-    while let Some(t) = log.transitions.get(&cur) {
-        chain.push(t);
-        cur = t.node;
-        if chain.len() > log.transitions.len() {
-            return Err(Error::Usage(format!("node {node}: the logged parents form a cycle")));
-        }
-    }
-    chain.reverse();
+fn path_to(log: &TaskLog, node: u64) -> Result<(Vec<LoggedStep>, NodeRef)> {
+    let chain = log.path(node)?;
+    let root = chain.first().map_or(node, |t| t.node);
     let world = World::new(log.spec.clone());
-    let mut at = NodeRef { id: cur, world, depth: 0, messages: vec![], message_ids: vec![] };
-    logged_messages(log, cur, &mut at)?;
+    let mut at = NodeRef { id: root, world, depth: 0, messages: vec![], message_ids: vec![] };
+    logged_messages(log, root, &mut at)?;
     let mut steps: Vec<LoggedStep> = Vec::new();
     for t in chain {
         let mut world = at.world.clone();
         let outcome = world.step(&t.action);
         let hash = world.hash().hex();
-        if log.hashes.get(&t.child) != Some(&hash) {
+        if log.nodes.get(&t.child).map(|n| &n.state_hash) != Some(&hash) {
             return Err(Error::Usage(format!("node {}: the replayed state differs from the logged one", t.child)));
         }
         let mut child = NodeRef {
@@ -209,10 +178,10 @@ pub fn extend(lake: &Lake, run: &str, from: &[u64], branching: Option<u32>) -> R
             Err(e) => return Err(e),
         };
         for &n in ns {
-            if !log.hashes.contains_key(&n) {
+            if !log.log.nodes.contains_key(&n) {
                 return Err(Error::Usage(format!("run {run:?} has no node {n}")));
             }
-            let (_, node) = path_to(&log, n)?;
+            let (_, node) = path_to(&log.log, n)?;
             if node.world.done() {
                 return Err(Error::Usage(format!("node {n} is the final state of its task: nothing to expand")));
             }
@@ -223,18 +192,17 @@ pub fn extend(lake: &Lake, run: &str, from: &[u64], branching: Option<u32>) -> R
     lake.sweep(run)?;
     let mut w = BatchWriter::begin(lake, run, &batch, by_task.keys().copied().collect())?;
     for (task, ns) in &by_task {
-        let log = &logs[task];
-        let used = Used::of(*task, &log.events);
-        let mut rec = Recorder::continuing(run, *task, used, &mut w);
+        let Logged { log, used, stage_starts } = &logs[task];
+        let mut rec = Recorder::continuing(run, *task, *used, &mut w);
         let mut tr = TaskRun::new(&mut rec, log.spec.clone(), seed, policy.as_ref());
-        tr.logged_hashes = log.hashes.clone();
+        tr.logged_hashes = log.nodes.iter().map(|(&id, n)| (id, n.state_hash.clone())).collect();
         let mut tried: BTreeSet<(u64, String)> =
             log.transitions.values().map(|t| tried_key(t.node, &t.action)).collect();
         let before = tr.nodes();
         for &n in ns {
             let (prefix, node) = path_to(log, n)?;
             tr.policy_seeds.insert(n, derive_seed(derive_seed(seed, "policy", n), "extend", marker));
-            if prefix.is_empty() && !log.stage_starts.contains(&n) {
+            if prefix.is_empty() && !stage_starts.contains(&n) {
                 tr.stage_started(&node)?;
             }
             let r = extend_node(&mut tr, prefix, &node, b, coach.as_deref(), reexecute, &mut tried)?;

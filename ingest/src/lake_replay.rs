@@ -32,7 +32,7 @@ pub struct TaskLog {
 }
 
 impl TaskLog {
-    fn from_events(path: &std::path::Path, task: u32, events: Vec<(u64, Event)>) -> Result<TaskLog> {
+    pub(crate) fn from_events(path: &std::path::Path, task: u32, events: Vec<(u64, Event)>) -> Result<TaskLog> {
         let mut spec = None;
         let mut nodes = BTreeMap::new();
         let mut transitions = BTreeMap::new();

@@ -1,7 +1,10 @@
 #!/usr/bin/env bash
-# The project's test command (the README's). Runs every test of the
-# workspace in the dev profile. Build artifacts go to CARGO_TARGET_DIR when
-# set (CI points it at a cache outside the clone).
+# The project's test command (the README's). Installs what the tests need
+# beyond the Rust toolchain (scripts/setup.sh: the pinned Python packages;
+# best effort, a test whose component is missing says "skipped" and why),
+# then runs every test of the workspace in the dev profile. Build artifacts
+# go to CARGO_TARGET_DIR when set (CI points it at a cache outside the clone).
 set -euo pipefail
 cd "$(dirname "$0")/.."
+bash scripts/setup.sh
 cargo test --workspace --locked

@@ -85,57 +85,39 @@ pub fn workspace_root() -> &'static Path {
     Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/.."))
 }
 
-/// A Python interpreter in a virtual environment holding the pinned
-/// packages of `tests/python/requirements.txt` (see `python_env_for`).
-pub fn python_env() -> std::path::PathBuf {
-    python_env_for("requirements.txt")
+/// The interpreter of the virtual environment that `scripts/setup.sh`
+/// installed for `tests/python/REQUIREMENTS` (the pinned packages, under
+/// the cache outside the clone), or why there is none. Tests never install
+/// anything themselves.
+pub fn python_env_for(requirements: &str) -> Result<std::path::PathBuf, String> {
+    let reqs_path = workspace_root().join("tests/python").join(requirements);
+    let reqs = std::fs::read(&reqs_path).map_err(|e| format!("{}: {e}", reqs_path.display()))?;
+    let name = requirements.trim_end_matches(".txt");
+    let dir = cache_dir().join("pyenv").join(name);
+    match std::fs::read(dir.join(".installed")) {
+        Ok(marker) if marker == reqs => Ok(dir.join("bin/python")),
+        Ok(_) => Err(format!("{} holds other versions than {requirements}; run scripts/setup.sh", dir.display())),
+        Err(_) => Err(format!("no Python environment for {requirements} at {}; run scripts/setup.sh", dir.display())),
+    }
 }
 
-/// A Python interpreter in a virtual environment holding the pinned
-/// packages of `tests/python/REQUIREMENTS`, created on first use under
-/// `~/.cache/magma-lake/` (outside the clone) and reused while the
-/// requirements are unchanged. Panics with the pip output if installing fails.
-pub fn python_env_for(requirements: &str) -> std::path::PathBuf {
-    let reqs_path = workspace_root().join("tests/python").join(requirements);
-    let reqs = std::fs::read_to_string(&reqs_path).expect("requirements");
-    let tag = blake3::hash(reqs.as_bytes()).to_hex()[..12].to_string();
-    let home = std::env::var("HOME").unwrap_or_else(|_| "/root".into());
-    let dir = Path::new(&home).join(".cache/magma-lake").join(format!("pyenv-{tag}"));
-    let python = dir.join("bin/python");
-    let marker = dir.join(".installed");
-    if marker.exists() {
-        return python;
+/// The cache outside the clone that `scripts/setup.sh` installs into.
+pub fn cache_dir() -> std::path::PathBuf {
+    match std::env::var_os("MAGMA_CACHE_DIR") {
+        Some(d) => d.into(),
+        None => Path::new(&std::env::var("HOME").unwrap_or_else(|_| "/root".into())).join(".cache/magma-lake"),
     }
-    std::fs::create_dir_all(dir.parent().expect("parent")).expect("cache dir");
-    // One installer at a time across test binaries: a directory as the lock.
-    let lock = dir.with_extension("lock");
-    let t0 = std::time::Instant::now();
-    while std::fs::create_dir(&lock).is_err() {
-        assert!(t0.elapsed().as_secs() < 900, "waited 15 min for {}", lock.display());
-        std::thread::sleep(std::time::Duration::from_millis(500));
-        if marker.exists() {
-            return python;
+}
+
+/// `python_env_for`, or `None` after printing that `test` is skipped and why.
+pub fn python_or_skip(requirements: &str, test: &str) -> Option<std::path::PathBuf> {
+    match python_env_for(requirements) {
+        Ok(p) => Some(p),
+        Err(why) => {
+            eprintln!("skipped: {test}: {why}");
+            None
         }
     }
-    let _ = std::fs::remove_dir_all(&dir);
-    let step = |cmd: &mut Command| {
-        let out = cmd.output().unwrap_or_else(|e| panic!("cannot run {cmd:?}: {e}"));
-        assert!(
-            out.status.success(),
-            "{cmd:?} failed:\n{}\n{}",
-            String::from_utf8_lossy(&out.stdout),
-            String::from_utf8_lossy(&out.stderr)
-        );
-    };
-    step(Command::new("python3").args(["-m", "venv"]).arg(&dir));
-    step(
-        Command::new(&python)
-            .args(["-m", "pip", "install", "--quiet", "--disable-pip-version-check", "-r"])
-            .arg(&reqs_path),
-    );
-    std::fs::write(&marker, &reqs).expect("marker");
-    let _ = std::fs::remove_dir(&lock);
-    python
 }
 
 /// Runs `magma query --format json` and returns its rows; panics on failure.

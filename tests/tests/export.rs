@@ -7,14 +7,17 @@
 
 use std::process::Command;
 
-use magma_tests::{assert_one_line_error, digests, python_env_for, query_json, run, scratch, workspace_root};
+use magma_tests::{assert_one_line_error, digests, python_or_skip, query_json, run, scratch, workspace_root};
 use serde_json::Value;
 
 const BIN: &str = env!("CARGO_BIN_EXE_magma");
 
-fn check_with_datasets(dir: &std::path::Path) -> Value {
+/// What `check_sft.py` (pyarrow and `datasets`) reads of the export in
+/// `dir`; `None` (the check skipped, and said so) without the environment.
+fn check_with_datasets(dir: &std::path::Path, test: &str) -> Option<Value> {
+    let python = python_or_skip("requirements-hf.txt", test)?;
     let home = dir.parent().unwrap().join("hf-home");
-    let out = Command::new(python_env_for("requirements-hf.txt"))
+    let out = Command::new(python)
         .arg(workspace_root().join("tests/python/check_sft.py"))
         .arg(dir)
         .env("HF_HOME", &home)
@@ -23,7 +26,7 @@ fn check_with_datasets(dir: &std::path::Path) -> Value {
         .output()
         .unwrap();
     assert!(out.status.success(), "check_sft.py failed:\n{}", String::from_utf8_lossy(&out.stderr));
-    serde_json::from_slice(&out.stdout).unwrap()
+    Some(serde_json::from_slice(&out.stdout).unwrap())
 }
 
 #[test]
@@ -47,15 +50,22 @@ fn shards_load_in_datasets_with_the_trl_shape_and_repeat_byte_for_byte() {
     }
     assert_eq!(digests(&a), digests(&b), "two exports differ");
     let shards = want.div_ceil(100);
-    let summary = check_with_datasets(&a);
-    assert_eq!(summary["pyarrow_rows"].as_u64(), Some(want));
-    assert_eq!(summary["datasets_rows"].as_u64(), Some(want));
-    let files: Vec<String> = serde_json::from_value(summary["files"].clone()).unwrap();
     let names: Vec<String> = (0..shards).map(|i| format!("train-{i:05}-of-{shards:05}.parquet")).collect();
+    let mut files: Vec<String> = std::fs::read_dir(a.join("data"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    files.sort();
     assert_eq!(files, names);
-    let origins: Vec<String> = serde_json::from_value(summary["origins"].clone()).unwrap();
-    assert!(origins.contains(&"coach_correction".to_string()), "{origins:?}");
-    assert_eq!(summary["scenarios"].as_array().unwrap().len(), 7);
+    if let Some(summary) = check_with_datasets(&a, "shards_load_in_datasets") {
+        assert_eq!(summary["pyarrow_rows"].as_u64(), Some(want));
+        assert_eq!(summary["datasets_rows"].as_u64(), Some(want));
+        let files: Vec<String> = serde_json::from_value(summary["files"].clone()).unwrap();
+        assert_eq!(files, names);
+        let origins: Vec<String> = serde_json::from_value(summary["origins"].clone()).unwrap();
+        assert!(origins.contains(&"coach_correction".to_string()), "{origins:?}");
+        assert_eq!(summary["scenarios"].as_array().unwrap().len(), 7);
+    }
     let card = std::fs::read_to_string(a.join("README.md")).unwrap();
     assert!(card.contains("path: data/train-*.parquet") && card.contains(&format!("{want} rows")), "{card}");
 
@@ -69,8 +79,9 @@ fn shards_load_in_datasets_with_the_trl_shape_and_repeat_byte_for_byte() {
     let j = dir.join("j");
     let r = run(BIN, &["export", "sft", "--lake", l, "--run", "mg", "--out", j.to_str().unwrap(), "--format", "jsonl"]);
     assert_eq!(r.code, 0, "{r:?}");
-    let summary = check_with_datasets(&j);
-    assert_eq!(summary["datasets_rows"].as_u64(), Some(want));
+    if let Some(summary) = check_with_datasets(&j, "shards_load_in_datasets (jsonl)") {
+        assert_eq!(summary["datasets_rows"].as_u64(), Some(want));
+    }
 
     // The prompt is the chat the policy saw: what replay rebuilds for the node.
     let bytes = std::fs::read(j.join("data/train-00000-of-00001.jsonl.zst")).unwrap();
@@ -147,7 +158,7 @@ fn unvalidated_labels_of_autotraj_and_no_reexec_export_as_such() {
         let out = dir.join(format!("sft-{run_name}"));
         let r = run(BIN, &["export", "sft", "--lake", l, "--run", run_name, "--out", out.to_str().unwrap()]);
         assert_eq!(r.code, 0, "{r:?}");
-        let summary = check_with_datasets(&out);
+        let Some(summary) = check_with_datasets(&out, "labels_export") else { continue };
         let sources: Vec<String> = serde_json::from_value(summary["sources"].clone()).unwrap();
         assert_eq!(sources, ["label", "validated"], "{run_name}");
         assert_eq!(summary["datasets_rows"].as_u64(), Some(n(run_name, "label") + n(run_name, "validated")));

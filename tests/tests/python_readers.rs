@@ -2,14 +2,15 @@
 //! `mcap` reader opens every MCAP file and counts the same messages, and
 //! DuckDB, pyarrow and Polars read every table, Hive partition `run`
 //! included, with the same row counts as the commit records. The packages
-//! are installed, pinned, into a virtual environment the test creates.
+//! are installed, pinned, by `scripts/setup.sh`; without them the test says
+//! it is skipped.
 
 use std::collections::BTreeMap;
 use std::process::Command;
 
 use magma_ingest::Lake;
 use magma_ingest::mcap_log::message_counts;
-use magma_tests::{python_env, run, workspace_root};
+use magma_tests::{python_or_skip, run, workspace_root};
 
 const BIN: &str = env!("CARGO_BIN_EXE_magma");
 
@@ -44,7 +45,9 @@ fn duckdb_pyarrow_polars_and_mcap_read_the_lake() {
             }
         }
     }
-    let python = python_env();
+    let Some(python) = python_or_skip("requirements.txt", "duckdb_pyarrow_polars_and_mcap_read_the_lake") else {
+        return;
+    };
     let out = Command::new(&python).arg(workspace_root().join("tests/python/read_lake.py")).arg(&dir).output().unwrap();
     assert!(out.status.success(), "read_lake.py failed:\n{}", String::from_utf8_lossy(&out.stderr));
     let got: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();

@@ -6,7 +6,7 @@
 
 use std::process::Command;
 
-use magma_tests::{assert_one_line_error, python_env, query_json, run, run_env, scratch, workspace_root};
+use magma_tests::{assert_one_line_error, python_or_skip, query_json, run, run_env, scratch, workspace_root};
 use serde_json::Value;
 
 const BIN: &str = env!("CARGO_BIN_EXE_magma");
@@ -45,7 +45,11 @@ fn duckdb_recomputes_subtree_success_and_selection_identically() {
     assert_eq!(r.code, 0, "{r:?}");
     generate(l, "b2", "magma-gen", &["--seed", "4", "--branching", "2"]);
     generate(l, "bon", "best-of-n", &["--policy", "noisy-oracle:large"]);
-    let out = Command::new(python_env())
+    let Some(python) = python_or_skip("requirements.txt", "duckdb_recomputes_subtree_success_and_selection_identically")
+    else {
+        return;
+    };
+    let out = Command::new(python)
         .arg(workspace_root().join("tests/python/crosscheck_selection.py"))
         .arg(&dir)
         .output()

@@ -21,6 +21,20 @@ pub const MISSING_FEEDBACK_PROB: f64 = 0.15;
 /// failure; bounds every branch of the tree.
 pub const STAGE_STEPS_SLACK: u32 = 6;
 
+/// Steps a stage with injected perturbations grants beyond what its
+/// perturbations' recoveries need (`Perturbation::extra_steps`): one
+/// off-nominal step. A recovery (paper §4: `a~^{l+1}` inserted after `a^l`)
+/// keeps the faulty step it reacts to, so after an injected execution
+/// failure that the policy ignored (a put after a failed grasp) the
+/// recovery's branch is one step longer than the correction's; without this
+/// step no recovery could complete such a stage within its budget, while
+/// the paper validates recoveries. The allowance belongs to the state (the
+/// stage's perturbations), not to the branch's origin, so a policy that
+/// recovers on its own after one such step is budgeted alike, and subtree
+/// success compares actions under one criterion. Unperturbed stages keep
+/// the exact budget.
+pub const RECOVERY_ALLOWANCE: u32 = 1;
+
 /// One step of the current stage, as the oracle judged it.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct StepRecord {
@@ -122,9 +136,10 @@ impl<S: Scenario> Episode<S> {
                 schedule.push(Perturbation::new(PerturbFamily::MissingFeedback, "", 1, at, 1));
             }
         }
+        let allowance = if schedule.is_empty() { 0 } else { RECOVERY_ALLOWANCE };
         self.perts = PerturbState::new(schedule);
         self.stage_steps = 0;
-        self.steps_budget = stages[j].steps_min + self.perts.extra_steps();
+        self.steps_budget = stages[j].steps_min + self.perts.extra_steps() + allowance;
         self.trace.clear();
     }
 

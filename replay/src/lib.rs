@@ -20,7 +20,7 @@ pub mod text;
 pub mod world;
 
 pub use data::{Data, DataError};
-pub use episode::{STAGE_STEPS_SLACK, StageVerdict, StepOutcome, StepRecord};
+pub use episode::{RECOVERY_ALLOWANCE, STAGE_STEPS_SLACK, StageVerdict, StepOutcome, StepRecord};
 pub use interface::{CanonCall, Interface};
 pub use perturb::{PerturbFamily, Perturbation};
 pub use rng::Rng;

@@ -322,6 +322,19 @@ impl World {
         with_episode!(self, _s, e, _S => &e.verdicts)
     }
 
+    /// This state as a coach imagines its future: the same state, with the
+    /// rest of the active stage executed nominally (its perturbation
+    /// schedule dropped; the budget it granted kept). For the unexecuted
+    /// repairs of `autotraj`, whose coach writes a corrected trajectory
+    /// without running it; never a state of the tree.
+    pub fn imagined(&self) -> World {
+        let mut w = self.clone();
+        with_episode_mut!(w, _s, e, _S => {
+            e.perts.schedule = Arc::new(Vec::new());
+        });
+        w
+    }
+
     /// The steps of the active stage so far.
     pub fn trace(&self) -> &[Arc<StepRecord>] {
         with_episode!(self, _s, e, _S => &e.trace)

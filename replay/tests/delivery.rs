@@ -180,7 +180,11 @@ fn seed_with(family: PerturbFamily) -> (Arc<TaskSpec>, String) {
         let spec = preset(SC, "paper_like", seed, true);
         let (w, _) = run_actions(spec.clone(), &golden()[..4]);
         if let Some(p) = w.perturbations().iter().find(|p| p.family == family) {
-            assert_eq!(w.steps_budget(), 3, "one extra step for the follow-up");
+            assert_eq!(
+                w.steps_budget(),
+                3 + magma_replay::RECOVERY_ALLOWANCE,
+                "one extra step for the follow-up, and the recovery allowance"
+            );
             return (spec, p.target.clone());
         }
     }

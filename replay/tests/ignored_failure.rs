@@ -3,8 +3,11 @@
 //! execution outcome"), in every scenario whose tools fail at execution.
 //! For each, a generated task where the expert's own call fails: the move
 //! that ignores the failure is offered right after it (and never after a
-//! successful call), it is invalid, tagged as a decision error, and the
-//! stage fails when the expert takes over again.
+//! successful call), it is invalid and tagged as a decision error. A
+//! perturbed stage's budget absorbs one wasted step
+//! (`RECOVERY_ALLOWANCE`), so ignoring once and letting the expert take
+//! over still completes it; ignoring twice does not, nor does an ignoring
+//! move that closes the stage.
 
 use std::sync::Arc;
 
@@ -46,11 +49,17 @@ fn failed_state(scenario: ScenarioId, variant: Option<&str>, steps_cap: u32, cod
     panic!("{scenario}: no expert call failed with {code} over seeds {SEEDS:?}");
 }
 
-/// Steps the ignoring move (asserting it is the expected tool, or a closing
-/// text when `tool` is `None`), then the expert to the stage's close, whose
-/// first error must be the ignoring step; returns that step's error and
-/// whether the stage still succeeded.
-fn ignore_then_expert(scenario: ScenarioId, seed: u64, mut w: World, tool: Option<&str>) -> (FailureClass, bool) {
+/// Steps the ignoring move `times` times (asserting it is the expected
+/// tool, or a closing text when `tool` is `None`), then the expert to the
+/// stage's close, whose first error must be the ignoring step; returns that
+/// step's error and whether the stage still succeeded.
+fn ignore_then_expert(
+    scenario: ScenarioId,
+    seed: u64,
+    mut w: World,
+    tool: Option<&str>,
+    times: usize,
+) -> (FailureClass, bool) {
     let ctx = format!("{scenario} seed {seed}");
     let a = w.expert_ignoring_failure().unwrap_or_else(|| panic!("{ctx}: no ignoring move after a failed call"));
     assert_eq!(a.tool_call().map(|c| c.name.as_str()), tool, "{ctx}: {a:?}");
@@ -69,6 +78,14 @@ fn ignore_then_expert(scenario: ScenarioId, seed: u64, mut w: World, tool: Optio
         assert!(w.expert_ignoring_failure().is_none(), "{ctx}");
     }
     let mut verdict = out.closed;
+    for _ in 1..times {
+        if verdict.is_some() {
+            break;
+        }
+        let again = w.step(&a);
+        assert!(!again.valid, "{ctx}: ignoring again is valid");
+        verdict = again.closed;
+    }
     let mut n = 0;
     while verdict.is_none() {
         assert!(n < EXPERT_STEPS_MAX, "{ctx}: stage did not close");
@@ -85,11 +102,21 @@ fn ignore_then_expert(scenario: ScenarioId, seed: u64, mut w: World, tool: Optio
     (error, v.success)
 }
 
-/// The ignoring step is a decision error and the stage fails because of it.
+/// The ignoring step is a decision error. A call that ignores the failure
+/// wastes one step, which the perturbed stage's recovery allowance absorbs
+/// when the expert recovers right after it; a second wasted step fails the
+/// stage. A text that ignores it closes the stage as a failure.
 fn assert_fails(scenario: ScenarioId, seed: u64, w: World, tool: Option<&str>, class: FailureClass) {
-    let (error, success) = ignore_then_expert(scenario, seed, w, tool);
+    let (error, success) = ignore_then_expert(scenario, seed, w.clone(), tool, 1);
     assert_eq!(error, class, "{scenario} seed {seed}");
-    assert!(!success, "{scenario} seed {seed}: the stage succeeded after ignoring the failure");
+    if tool.is_none() {
+        assert!(!success, "{scenario} seed {seed}: the stage succeeded after ignoring the failure");
+        return;
+    }
+    assert!(success, "{scenario} seed {seed}: one wasted step exceeded the recovery allowance");
+    let (error, success) = ignore_then_expert(scenario, seed, w, tool, 2);
+    assert_eq!(error, class, "{scenario} seed {seed}");
+    assert!(!success, "{scenario} seed {seed}: the stage succeeded after ignoring the failure twice");
 }
 
 #[test]
@@ -115,7 +142,7 @@ fn color_sorting_put_after_an_unreachable_take() {
     let a = w.expert_ignoring_failure().expect("offered");
     let color = a.tool_call().and_then(|c| c.arguments.get("color")).and_then(|v| v.as_str()).expect("color");
     assert!(cube.starts_with(color), "{cube} vs {color}");
-    let (error, _) = ignore_then_expert(sc, seed, w, Some("put_to_box"));
+    let (error, _) = ignore_then_expert(sc, seed, w, Some("put_to_box"), 1);
     assert_eq!(error, FailureClass::GoalFailure);
 }
 
@@ -125,7 +152,7 @@ fn color_sorting_put_after_an_unreachable_take() {
 fn laundry_drop_after_an_unreachable_take() {
     let sc = ScenarioId::Laundry;
     let (seed, w) = failed_state(sc, None, 20, "unreachable");
-    let (error, _) = ignore_then_expert(sc, seed, w, Some("drop"));
+    let (error, _) = ignore_then_expert(sc, seed, w, Some("drop"), 1);
     assert_eq!(error, FailureClass::GoalFailure);
 }
 
@@ -136,11 +163,16 @@ fn sorting_put_after_a_failed_grasp() {
     assert_fails(sc, seed, w, Some("put"), FailureClass::GoalFailure);
 }
 
+/// Starting the machine with no capsule is not only a wasted step: the
+/// machine calls must be exactly the goal's, so the stage fails even within
+/// the recovery allowance.
 #[test]
 fn make_coffee_start_after_a_failed_load() {
     let sc = ScenarioId::MakeCoffee;
     let (seed, w) = failed_state(sc, None, 20, "unreachable");
-    assert_fails(sc, seed, w, Some("start_machine"), FailureClass::GoalFailure);
+    let (error, success) = ignore_then_expert(sc, seed, w, Some("start_machine"), 1);
+    assert_eq!(error, FailureClass::GoalFailure);
+    assert!(!success, "{sc} seed {seed}: the stage succeeded after a start with no capsule");
 }
 
 #[test]

@@ -261,7 +261,7 @@ fn unreachable_pod_retry_succeeds_and_ignoring_it_fails() {
     // Retrying the load `count` times is the valid continuation.
     let mut w = World::new(spec.clone());
     w.step(&say("Noted."));
-    assert_eq!(w.steps_budget(), 8 + count);
+    assert_eq!(w.steps_budget(), 8 + count + magma_replay::RECOVERY_ALLOWANCE);
     w.step(&members("DISCO"));
     w.step(&place());
     for _ in 0..count {

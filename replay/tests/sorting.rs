@@ -202,7 +202,16 @@ fn put_after_failed_grasp_is_a_decision_error() {
     let out = w.step(&a);
     assert_eq!(out.error, Some(FailureClass::GoalFailure));
     assert_eq!(out.feedback.as_ref().unwrap().code, "nothing_held");
+    // The perturbed stage's recovery allowance absorbs this one wasted step;
+    // a second one fails the stage, tagged by the first decision error.
     let stage = w.stage();
+    let mut once = w.clone();
+    while once.stage() == stage && !once.done() {
+        let a = once.expert_action();
+        once.step(&a);
+    }
+    assert!(once.verdicts()[stage as usize].success, "{:?}", once.verdicts()[stage as usize]);
+    assert!(!w.step(&a).valid);
     while w.stage() == stage && !w.done() {
         let a = w.expert_action();
         w.step(&a);

@@ -29,14 +29,18 @@ fn state_hashes_along_expert_paths_are_pinned() {
     let got: Vec<(ScenarioId, String)> = ScenarioId::ALL.iter().map(|&s| (s, digest_of_paths(s))).collect();
     // Taken on 2026-12-16 (lake format 2) before the worlds shared their
     // unchanging parts behind `Arc`; the sharing must not change them.
+    // Retaken on 2026-12-17 (lake format 4) for the recovery allowance: a
+    // perturbed stage's budget grew by one step, so the five scenarios with
+    // perturbations changed and the two without (Warehouse Sorting, Press
+    // Button) kept their digests.
     let want = [
         (ScenarioId::WarehouseSorting, "3ca927fc55e9155c2a0a8cd84fe8cc73"),
-        (ScenarioId::MakeCoffee, "1d29531e7c85850165631d448de50fa0"),
-        (ScenarioId::ColorSorting, "230e2cc93bd45c72c0d28b3dd01b47ed"),
-        (ScenarioId::Laundry, "1057a493828aa65244f798401c3e4b82"),
-        (ScenarioId::Delivery, "52022a8782134c6a3e4a264977ec3480"),
+        (ScenarioId::MakeCoffee, "2a3936b3ec4113b743498cc5a8c78c5b"),
+        (ScenarioId::ColorSorting, "90975fef04643630b53de316e762a428"),
+        (ScenarioId::Laundry, "e920599ad23cc5a9bf7e6a1c5446dd8f"),
+        (ScenarioId::Delivery, "df3b00905548bb7e9cebf9a98fd892e8"),
         (ScenarioId::PressButton, "fb38f475f74392ea6d13abd49e06c92e"),
-        (ScenarioId::Sorting, "12015239fb6f7fc786f81cc810807998"),
+        (ScenarioId::Sorting, "29ea255ee519909fee28dd995f93725a"),
     ];
     let want: Vec<(ScenarioId, String)> = want.iter().map(|&(s, d)| (s, d.to_string())).collect();
     assert_eq!(got, want);

@@ -1,31 +1,45 @@
 //! The `magma-gen` collector (paper §4 "Rollout tree", Appendix "Stage-Wise
 //! Tree Expansion Control"). Per task, stage by stage:
 //!
-//! 1. From each released parent (a stage-start node) sample `B` policy
-//!    actions; each defines a branch that the policy continues (one sample
-//!    per state) until the stage closes.
+//! 1. From each released parent (a stage-start node) the policy continues
+//!    until the stage closes, sampling `B` actions at every state it
+//!    expands (§4 "Branching Factor": "at each expanded state"): the first
+//!    sample continues the branch, every other distinct one starts a
+//!    sibling branch from that state. A sample equal to one already taken
+//!    from the state is logged (the call was made) but not executed again:
+//!    the same action defines the same child.
 //! 2. When a branch's stage fails, the coach diagnoses it; each candidate is
 //!    re-executed from its node (the parent of step `l` for a correction, its
 //!    child for a recovery): the node's `World` is the snapshot of that state
 //!    (its hash is the logged one, checked in debug builds) and carries the
 //!    stage's fixed perturbation schedule, so the branch runs under the same
 //!    conditions as its siblings. The policy continues until the stage
-//!    closes. A failed candidate branch is re-diagnosed, up to
-//!    `COACH_ROUNDS_MAX` diagnoses along one lineage.
+//!    closes. A failed candidate branch is diagnosed again, and so on while
+//!    the stage's branch budget (`BRANCHES_PER_STAGE_MAX`) and the tree's
+//!    node budget (`TREE_NODES_MAX`) allow: the paper's "multiple diagnoses"
+//!    of one trajectory (Appendix "Sequential attribution"), with no cap of
+//!    its own.
 //! 3. Every completed branch is a rollout with edges from the stage-start
 //!    node to its leaf. Successful leaves go to the stage's pool; at most
-//!    `RELEASE_MAX` are released as the next stage's parents, one per
-//!    decision signature first (near-identical leaves are down-sampled).
-//!    When a stage gets no successful leaf, further leaves are released from
-//!    the nearest upstream pool that has any (at most `RELAX_MAX` per task);
-//!    with none left the task stops there and its later subgoals are not
-//!    received.
+//!    `RELEASE_MAX` are released as the next stage's parents, leaves with
+//!    nearly identical ancestor decisions down-sampled. When the next stage
+//!    would receive fewer than `PARENTS_MIN` parents (none when the stage
+//!    had no success), the rule is relaxed: further leaves of the same pool,
+//!    near-identical ones included, then successful leaves of the nearest
+//!    upstream pool that has any, are released (at most `RELAX_MAX` per
+//!    task); those upstream parents are expanded again from their stage. A
+//!    task whose stage gets no parent stops there and its later subgoals
+//!    are not received.
 //!
-//! Near-identical, precisely: the decision signature of a leaf is the list of
-//! tool calls of its stage that the tool schema accepted (feedback status not
-//! `error`), each rendered canonically (`ToolCall::render`: sorted arguments),
-//! in order; text turns, malformed output and rejected calls are left out.
-//! Two leaves are near-identical when their signatures are equal.
+//! Ancestor decisions, precisely: the decision signature of a branch is the
+//! list of tool calls of its stage that the tool schema accepted (feedback
+//! status not `error`), each rendered canonically (`ToolCall::render`:
+//! sorted arguments), in order; text turns, malformed output and rejected
+//! calls are left out. A leaf's ancestry is the signatures of its stages
+//! from the task's root. Two leaves are near-identical when their ancestries
+//! are equal; the release takes, one at a time, the leaf of the pool whose
+//! ancestry is farthest (in steps to the branch point) from every leaf the
+//! pool released before, ties to the earliest leaf.
 //!
 //! A candidate is not executed (its `child` stays empty in the intervention
 //! event) when the same action was already taken from the same node (the
@@ -34,7 +48,7 @@
 //! candidate is executed. Everything is deterministic: ids in emission order, seeds
 //! from (run seed, node id), iteration in id order, no hash maps.
 
-use std::collections::{BTreeSet, VecDeque};
+use std::collections::{BTreeMap, BTreeSet, VecDeque};
 use std::rc::Rc;
 
 use magma_replay::episode::{StageVerdict, StepOutcome};
@@ -47,16 +61,16 @@ use crate::coach::{Coach, FailedStage, StageStep, consult, intervention, proposa
 use crate::collect::{NodeRef, TaskRun};
 use crate::error::Result;
 use crate::plan::PlannedTask;
+use crate::policy::Sample;
 
-/// Successful leaves of a stage released as parents of the next one.
+/// Successful leaves of a stage released at once as parents of the next one.
 pub const RELEASE_MAX: usize = 2;
-/// Extra parents released from upstream pools when a stage starves, per task.
+/// A stage that would receive fewer parents than this relaxes the release.
+pub const PARENTS_MIN: usize = 2;
+/// Extra parents released by relaxation, per task.
 pub const RELAX_MAX: usize = 2;
 /// Branches (policy samples and executed candidates) per stage of a task.
 pub const BRANCHES_PER_STAGE_MAX: usize = 32;
-/// Diagnoses along one lineage: a failed branch is diagnosed, a failed
-/// corrected branch re-diagnosed, up to this many times.
-pub const COACH_ROUNDS_MAX: u32 = 2;
 /// Nodes per task tree; a branch starts only if it fits whole.
 pub const TREE_NODES_MAX: u64 = 2_000;
 /// Bound on `--branching`.
@@ -66,9 +80,9 @@ pub const BRANCHING_MAX: u32 = 8;
 pub fn limits_json() -> Value {
     json!({
         "release_max": RELEASE_MAX,
+        "parents_min": PARENTS_MIN,
         "relax_max": RELAX_MAX,
         "branches_per_stage_max": BRANCHES_PER_STAGE_MAX,
-        "coach_rounds_max": COACH_ROUNDS_MAX,
         "tree_nodes_max": TREE_NODES_MAX,
         "stage_steps_slack": STAGE_STEPS_SLACK,
     })
@@ -86,10 +100,11 @@ pub struct Reexecution {
 }
 
 /// One parent released by relaxation: a successful leaf of stage
-/// `from_stage` released because stage `starved_stage` got no successful leaf.
+/// `from_stage` released because stage `short_stage` would have received
+/// fewer than `PARENTS_MIN` parents.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct Relaxation {
-    pub starved_stage: u32,
+    pub short_stage: u32,
     pub from_stage: u32,
     pub node: u64,
 }
@@ -125,17 +140,33 @@ type Path = Vec<Rc<Step>>;
 /// A successful stage leaf: a candidate parent of the next stage.
 struct Leaf {
     node: NodeRef,
-    signature: Vec<String>,
+    /// The decision signatures of its stages from the root, this one last.
+    ancestry: Vec<String>,
+}
+
+/// A branch waiting to start: its first action, sampled at `node`, which
+/// `prefix` reaches from the stage start.
+struct Pending {
+    prefix: Path,
+    node: NodeRef,
+    sample: Sample,
+    call: u64,
 }
 
 /// The decision signature of a branch (see the module doc).
-fn signature(path: &Path) -> Vec<String> {
+fn signature(path: &[Rc<Step>]) -> Vec<String> {
     path.iter()
         .filter_map(|s| match (s.action.tool_call(), &s.outcome.feedback) {
             (Some(c), Some(fb)) if fb.status != FeedbackStatus::Error => Some(c.render()),
             _ => None,
         })
         .collect()
+}
+
+/// Steps between two ancestries through their branch point.
+fn distance(a: &[String], b: &[String]) -> usize {
+    let common = a.iter().zip(b).take_while(|(x, y)| x == y).count();
+    a.len() + b.len() - 2 * common
 }
 
 fn action_key(node: u64, action: &Action) -> (u64, String) {
@@ -187,15 +218,39 @@ impl Tree<'_, '_, '_> {
         Ok(path)
     }
 
-    /// Lets the policy continue `path` until its stage closes; emits the rollout.
-    fn finish(&mut self, mut path: Path) -> Result<(Path, StageVerdict)> {
+    /// `B` policy samples at `node`: the first one, and each later one whose
+    /// action differs from the earlier ones and was never taken from `node`
+    /// (queued in `pending` as a sibling branch after `prefix`).
+    fn expand_state(
+        &mut self,
+        prefix: &[Rc<Step>],
+        node: &NodeRef,
+        pending: &mut VecDeque<Pending>,
+    ) -> Result<Option<(Sample, u64)>> {
+        let mut first = None;
+        let mut seen: Vec<Action> = Vec::new();
+        for (sample, call) in self.tr.sample(node, self.branching)? {
+            let fresh = !seen.contains(&sample.action);
+            seen.push(sample.action.clone());
+            if first.is_none() {
+                first = Some((sample, call));
+            } else if fresh && !self.tried.contains(&action_key(node.id, &sample.action)) {
+                pending.push_back(Pending { prefix: prefix.to_vec(), node: node.clone(), sample, call });
+            }
+        }
+        Ok(first)
+    }
+
+    /// Lets the policy continue `path` until its stage closes, sampling `B`
+    /// actions at every state (siblings go to `pending`); emits the rollout.
+    fn finish(&mut self, mut path: Path, pending: &mut VecDeque<Pending>) -> Result<(Path, StageVerdict)> {
         let verdict = loop {
             let last = path.last().expect("a branch has a step");
             if let Some(v) = &last.outcome.closed {
                 break v.clone();
             }
             let node = last.child.clone();
-            let (sample, call) = self.tr.sample(&node, 1)?.remove(0);
+            let (sample, call) = self.expand_state(&path, &node, pending)?.expect("B >= 1 samples");
             let (child, outcome) =
                 self.tr.step(&node, &sample.raw, &sample.action, Origin::PolicySample, Some(call))?;
             self.tried.insert(action_key(node.id, &sample.action));
@@ -210,31 +265,51 @@ impl Tree<'_, '_, '_> {
         Ok((path, verdict))
     }
 
-    /// Expands one stage-start node; returns its successful leaves.
-    fn expand(&mut self, parent: &NodeRef) -> Result<Vec<Leaf>> {
-        self.expand_at(&[], parent)
+    /// Runs every pending sibling branch (and those they spawn), in order.
+    fn drain(
+        &mut self,
+        pending: &mut VecDeque<Pending>,
+        leaves: &mut Vec<(Path, NodeRef)>,
+        failed: &mut VecDeque<(Path, StageVerdict)>,
+    ) -> Result<()> {
+        while let Some(p) = pending.pop_front() {
+            if self.tried.contains(&action_key(p.node.id, &p.sample.action)) || !self.fits(&p.node) {
+                continue;
+            }
+            let path =
+                self.begin(&p.prefix, &p.node, &p.sample.raw, &p.sample.action, Origin::PolicySample, Some(p.call))?;
+            let (path, v) = self.finish(path, pending)?;
+            settle(path, v, leaves, failed);
+        }
+        Ok(())
     }
 
     /// Expands `parent`, reached from its stage's start by `prefix` (empty
-    /// for a stage-start node); returns the successful leaves.
-    fn expand_at(&mut self, prefix: &[Rc<Step>], parent: &NodeRef) -> Result<Vec<Leaf>> {
+    /// for a stage-start node); returns the successful leaves with the
+    /// stage's decision signature of each.
+    fn expand_at(&mut self, prefix: &[Rc<Step>], parent: &NodeRef) -> Result<Vec<(NodeRef, Vec<String>)>> {
         let mut leaves = Vec::new();
-        let mut failed: VecDeque<(Path, StageVerdict, u32)> = VecDeque::new();
+        let mut failed: VecDeque<(Path, StageVerdict)> = VecDeque::new();
         if !self.fits(parent) {
-            return Ok(leaves);
+            return Ok(Vec::new());
         }
-        for (sample, call) in self.tr.sample(parent, self.branching)? {
-            if !self.fits(parent) {
-                break;
-            }
+        // The first sample always starts a branch (`gen --extend` may name a
+        // node whose logged action the policy samples again: a new rollout
+        // of it is what the user asked for); the others only when new.
+        let mut pending = VecDeque::new();
+        if let Some((sample, call)) = self.expand_state(prefix, parent, &mut pending)? {
             let path = self.begin(prefix, parent, &sample.raw, &sample.action, Origin::PolicySample, Some(call))?;
-            let (path, v) = self.finish(path)?;
-            self.settle(path, v, 0, &mut leaves, &mut failed);
+            let (path, v) = self.finish(path, &mut pending)?;
+            settle(path, v, &mut leaves, &mut failed);
         }
-        while let Some((path, verdict, round)) = failed.pop_front() {
+        self.drain(&mut pending, &mut leaves, &mut failed)?;
+        let j = parent.world.stage() as usize;
+        while let Some((path, verdict)) = failed.pop_front() {
             let Some(coach) = self.coach else { break };
-            if round >= COACH_ROUNDS_MAX {
-                continue;
+            // Consultations go on while the stage can still start a branch.
+            if self.stage_branches[j] >= BRANCHES_PER_STAGE_MAX {
+                self.report.bounded = true;
+                break;
             }
             let tools = self.tr.tools.clone();
             let stage = FailedStage {
@@ -260,7 +335,7 @@ impl Tree<'_, '_, '_> {
                 };
                 let mut child = None;
                 if self.reexecute && !self.tried.contains(&action_key(node.id, &p.action)) && self.fits(node) {
-                    self.restore_check(parent.id, node, p.kind);
+                    self.restore_check(prefix.first().map_or(node.id, |s| s.parent.id), node, p.kind);
                     let origin = match p.kind {
                         CandidateKind::Correction => Origin::CoachCorrection,
                         CandidateKind::Recovery => Origin::CoachRecovery,
@@ -275,27 +350,12 @@ impl Tree<'_, '_, '_> {
             intervention(self.tr, &stage, &coached, candidates)?;
             drop(stage);
             for np in started {
-                let (np, v) = self.finish(np)?;
-                self.settle(np, v, round + 1, &mut leaves, &mut failed);
+                let (np, v) = self.finish(np, &mut pending)?;
+                settle(np, v, &mut leaves, &mut failed);
+                self.drain(&mut pending, &mut leaves, &mut failed)?;
             }
         }
-        Ok(leaves)
-    }
-
-    fn settle(
-        &mut self,
-        path: Path,
-        verdict: StageVerdict,
-        round: u32,
-        leaves: &mut Vec<Leaf>,
-        failed: &mut VecDeque<(Path, StageVerdict, u32)>,
-    ) {
-        if verdict.success {
-            let node = path.last().expect("a branch has a step").child.clone();
-            leaves.push(Leaf { signature: signature(&path), node });
-        } else {
-            failed.push_back((path, verdict, round));
-        }
+        Ok(leaves.into_iter().map(|(path, node)| (node, signature(&path))).collect())
     }
 
     /// Records the state a candidate is re-executed from. The node's world is
@@ -318,37 +378,43 @@ impl Tree<'_, '_, '_> {
     }
 }
 
-/// Takes up to `n` leaves from `pool` (kept in id order): first one per
-/// signature not yet released from this pool; then, if none qualified or
-/// `relaxed`, further leaves in id order.
-fn release(pool: &mut Vec<Leaf>, released: &mut BTreeSet<Vec<String>>, n: usize, relaxed: bool) -> Vec<NodeRef> {
-    let mut take: Vec<usize> = Vec::new();
-    for (i, leaf) in pool.iter().enumerate() {
-        if take.len() == n {
-            break;
-        }
-        if !released.contains(&leaf.signature) && !take.iter().any(|&t| pool[t].signature == leaf.signature) {
-            take.push(i);
-        }
+/// Files a finished branch: its leaf among the successes, or the branch
+/// among the failures the coach reads.
+fn settle(
+    path: Path,
+    verdict: StageVerdict,
+    leaves: &mut Vec<(Path, NodeRef)>,
+    failed: &mut VecDeque<(Path, StageVerdict)>,
+) {
+    if verdict.success {
+        let node = path.last().expect("a branch has a step").child.clone();
+        leaves.push((path, node));
+    } else {
+        failed.push_back((path, verdict));
     }
-    if take.is_empty() || relaxed {
-        for i in 0..pool.len() {
-            if take.len() == n || (!relaxed && !take.is_empty()) {
-                break;
-            }
-            if !take.contains(&i) {
-                take.push(i);
-            }
-        }
-    }
-    take.sort_unstable();
+}
+
+/// Takes up to `n` leaves from `pool` (kept in id order), one at a time: the
+/// leaf whose ancestry is farthest from every ancestry in `released` (which
+/// grows), ties to the earliest; a leaf equal to a released one only when
+/// `relaxed`.
+fn release(pool: &mut Vec<Leaf>, released: &mut Vec<Vec<String>>, n: usize, relaxed: bool) -> Vec<Leaf> {
     let mut out = Vec::new();
-    for &i in take.iter().rev() {
+    while out.len() < n {
+        let far = |leaf: &Leaf| released.iter().map(|r| distance(&leaf.ancestry, r)).min().unwrap_or(usize::MAX);
+        let mut best: Option<(usize, usize)> = None;
+        for (i, leaf) in pool.iter().enumerate() {
+            let d = far(leaf);
+            if (d > 0 || relaxed) && best.is_none_or(|(_, bd)| d > bd) {
+                best = Some((i, d));
+            }
+        }
+        let Some((i, _)) = best else { break };
         let leaf = pool.remove(i);
-        released.insert(leaf.signature);
-        out.push(leaf.node);
+        released.push(leaf.ancestry.clone());
+        out.push(leaf);
     }
-    out.reverse();
+    out.sort_by_key(|l| l.node.id);
     out
 }
 
@@ -447,43 +513,69 @@ fn collect_tree(
         report: TreeReport::default(),
     };
     let mut pools: Vec<Vec<Leaf>> = (0..n).map(|_| Vec::new()).collect();
-    let mut released: Vec<BTreeSet<Vec<String>>> = vec![BTreeSet::new(); n];
+    // The ancestries each pool released, and the parents each stage received.
+    let mut released: Vec<Vec<Vec<String>>> = vec![Vec::new(); n];
+    let mut received = vec![0usize; n];
     let mut relax_left = RELAX_MAX;
-    let mut j = 0;
-    let mut parents = vec![root.clone()];
-    loop {
+    // Parents waiting to be expanded, by stage, with their ancestries; the
+    // lowest stage first, so relaxed upstream parents run before the stage
+    // that was short of parents.
+    let mut work: BTreeMap<usize, Vec<Leaf>> = BTreeMap::new();
+    work.insert(0, vec![Leaf { node: root.clone(), ancestry: Vec::new() }]);
+    received[0] = 1;
+    while let Some((j, parents)) = work.pop_first() {
         let mut new = 0;
-        for p in &parents {
-            if !tree.fits(p) {
+        for p in parents {
+            if !tree.fits(&p.node) {
                 continue;
             }
-            if p.id != root.id {
-                tree.tr.stage_started(p)?;
+            if p.node.id != root.id {
+                tree.tr.stage_started(&p.node)?;
             }
-            let leaves = tree.expand(p)?;
-            new += leaves.len();
-            pools[j].extend(leaves);
+            for (node, signature) in tree.expand_at(&[], &p.node)? {
+                let mut ancestry = p.ancestry.clone();
+                ancestry.extend(signature);
+                pools[j].push(Leaf { node, ancestry });
+                new += 1;
+            }
         }
         if new > 0 {
             tree.report.stages_completed = tree.report.stages_completed.max(j as u32 + 1);
-            if j + 1 == n {
-                break;
-            }
-            parents = release(&mut pools[j], &mut released[j], RELEASE_MAX, false);
-            j += 1;
+        }
+        if j + 1 == n {
             continue;
         }
-        // Stage j starved: relax from the nearest upstream pool.
-        let Some(k) = (0..j).rev().find(|&k| !pools[k].is_empty()) else { break };
-        if relax_left == 0 {
-            break;
+        let mut out = release(&mut pools[j], &mut released[j], RELEASE_MAX, false);
+        received[j + 1] += out.len();
+        // Relaxation: stage j + 1 is short of parents. Near-identical leaves
+        // of the same pool first, then the nearest upstream pool with leaves,
+        // whose parents are expanded again from their own stage.
+        let short = |received: &[usize], left: usize| PARENTS_MIN.saturating_sub(received[j + 1]).min(left);
+        let need = short(&received, relax_left);
+        if need > 0 {
+            let extra = release(&mut pools[j], &mut released[j], need, true);
+            relax_left -= extra.len();
+            received[j + 1] += extra.len();
+            for l in &extra {
+                tree.report.relaxed.push(Relaxation { short_stage: j as u32 + 1, from_stage: j as u32, node: l.node.id });
+            }
+            out.extend(extra);
         }
-        parents = release(&mut pools[k], &mut released[k], relax_left.min(RELEASE_MAX), true);
-        relax_left -= parents.len();
-        for p in &parents {
-            tree.report.relaxed.push(Relaxation { starved_stage: j as u32, from_stage: k as u32, node: p.id });
+        if !out.is_empty() {
+            work.entry(j + 1).or_default().extend(out);
         }
-        j = k + 1;
+        let need = short(&received, relax_left);
+        if need > 0
+            && let Some(k) = (0..j).rev().find(|&k| !pools[k].is_empty())
+        {
+            let extra = release(&mut pools[k], &mut released[k], need, true);
+            relax_left -= extra.len();
+            received[k + 1] += extra.len();
+            for l in &extra {
+                tree.report.relaxed.push(Relaxation { short_stage: j as u32 + 1, from_stage: k as u32, node: l.node.id });
+            }
+            work.entry(k + 1).or_default().extend(extra);
+        }
     }
     Ok(tree.report)
 }
@@ -492,7 +584,7 @@ fn collect_tree(
 mod tests {
     use super::*;
 
-    fn leaf(id: u64, sig: &[&str]) -> Leaf {
+    fn leaf(id: u64, ancestry: &[&str]) -> Leaf {
         let spec = magma_replay::testing::preset(magma_schemas::ScenarioId::PressButton, "even_first", 0, false);
         let node = NodeRef {
             id,
@@ -501,27 +593,27 @@ mod tests {
             messages: Vec::new(),
             message_ids: Vec::new(),
         };
-        Leaf { node, signature: sig.iter().map(|s| s.to_string()).collect() }
+        Leaf { node, ancestry: ancestry.iter().map(|s| s.to_string()).collect() }
     }
 
-    fn ids(v: &[NodeRef]) -> Vec<u64> {
-        v.iter().map(|n| n.id).collect()
+    fn ids(v: &[Leaf]) -> Vec<u64> {
+        v.iter().map(|l| l.node.id).collect()
     }
 
     #[test]
-    fn release_prefers_distinct_decisions_and_down_samples_near_identical_leaves() {
-        let a = ["press_button(id=\"b2\")", "press_button(id=\"b4\")"];
-        let b = ["press_button(id=\"b4\")", "press_button(id=\"b2\")"];
-        let mut pool = vec![leaf(1, &a), leaf(2, &a), leaf(3, &b), leaf(4, &a)];
-        let mut released = BTreeSet::new();
-        assert_eq!(ids(&release(&mut pool, &mut released, RELEASE_MAX, false)), vec![1, 3]);
-        // Only near-identical leaves are left: one is still released rather
-        // than none, so a stage with successes never starves its successor.
-        assert_eq!(ids(&release(&mut pool, &mut released, RELEASE_MAX, false)), vec![2]);
-        // Relaxed: whatever is left, up to n.
-        let mut pool = vec![leaf(5, &a), leaf(6, &a), leaf(7, &a)];
-        assert_eq!(ids(&release(&mut pool, &mut released, 2, true)), vec![5, 6]);
-        assert_eq!(ids(&pool.iter().map(|l| l.node.clone()).collect::<Vec<_>>()), vec![7]);
+    fn release_prefers_distant_ancestries_and_down_samples_near_identical_leaves() {
+        let (p2, p4, p6) = ("press_button(id=\"b2\")", "press_button(id=\"b4\")", "press_button(id=\"b6\")");
+        // 1 and 2 share everything; 3 branched off after the first press, 4
+        // at the very start.
+        let mut pool =
+            vec![leaf(1, &[p2, p4, p6]), leaf(2, &[p2, p4, p6]), leaf(3, &[p2, p6, p4]), leaf(4, &[p4, p2, p6])];
+        let mut released = Vec::new();
+        assert_eq!(ids(&release(&mut pool, &mut released, RELEASE_MAX, false)), vec![1, 4]);
+        assert_eq!(ids(&release(&mut pool, &mut released, RELEASE_MAX, false)), vec![3]);
+        // Only a near-identical leaf is left: released only when relaxed.
+        assert!(release(&mut pool, &mut released, RELEASE_MAX, false).is_empty());
+        assert_eq!(ids(&release(&mut pool, &mut released, RELEASE_MAX, true)), vec![2]);
+        assert!(pool.is_empty());
     }
 
     #[test]

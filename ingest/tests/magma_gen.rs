@@ -11,9 +11,9 @@ use std::sync::Arc;
 use magma_ingest::batch::VecSink;
 use magma_ingest::coach::OracleCoach;
 use magma_ingest::collect::TaskRun;
-use magma_ingest::magma_gen::{RELAX_MAX, RELEASE_MAX, TREE_NODES_MAX, TreeReport, collect_magma_gen};
+use magma_ingest::magma_gen::{PARENTS_MIN, RELAX_MAX, RELEASE_MAX, TREE_NODES_MAX, TreeReport, collect_magma_gen};
 use magma_ingest::plan::Plan;
-use magma_ingest::policy::parse_policy;
+use magma_ingest::policy::{NoisyOracle, Profile, parse_policy};
 use magma_ingest::record::Recorder;
 use magma_replay::Data;
 use magma_schemas::events::{CandidateKind, Event, Node, Origin, StageStarted, Transition};
@@ -180,14 +180,15 @@ fn rollouts_run_from_the_stage_start_to_a_closed_leaf() {
         assert!(r.stages_completed as usize <= e.spec(SEED, true, Data::embedded()).unwrap().stages_len());
     }
     // Stage-wise release: at most RELEASE_MAX stage starts per stage and
-    // task, plus relaxation.
+    // expansion of the stage before it (one, plus one per relaxed lineage),
+    // plus the relaxed parents themselves.
     let mut starts: BTreeMap<(u32, u32), usize> = BTreeMap::new();
     for s in log.stages.values() {
         *starts.entry((s.task, s.stage)).or_default() += 1;
     }
     for ((task, stage), n) in starts {
         let relaxed = reports[task as usize].relaxed.len();
-        assert!(n <= RELEASE_MAX + relaxed, "task {task} stage {stage}: {n} stage starts");
+        assert!(n <= RELEASE_MAX * (1 + relaxed) + relaxed, "task {task} stage {stage}: {n} stage starts");
     }
 }
 
@@ -201,7 +202,7 @@ fn the_collector_is_deterministic_and_the_coach_changes_the_tree() {
 }
 
 #[test]
-fn a_starved_stage_relaxes_from_upstream_pools_and_a_task_without_success_stops() {
+fn a_stage_short_of_parents_relaxes_and_a_task_without_success_stops() {
     let (events, reports) = shared();
     let log = index(events);
     let mut relaxed_tasks = 0;
@@ -224,29 +225,145 @@ fn a_starved_stage_relaxes_from_upstream_pools_and_a_task_without_success_stops(
         // No later subgoal is received without a success in the one before.
         assert!(last_started <= r.stages_completed, "task {task}: stage {last_started} started");
         assert!(r.relaxed.len() <= RELAX_MAX);
-        let Some(first) = r.relaxed.first() else { continue };
-        relaxed_tasks += 1;
-        // The released node is a successful, not yet released leaf of an
-        // upstream stage, and the starved stage had no success before it.
-        assert!(first.from_stage < first.starved_stage);
-        assert_eq!(log.nodes[&first.node].stage, first.from_stage + 1);
-        let at = evs
-            .iter()
-            .position(|e| matches!(e, Event::StageStarted(s) if s.node == first.node))
-            .expect("a relaxed parent is expanded");
-        assert!(
-            evs[..at].iter().any(|e| matches!(e, Event::Rollout(x) if x.leaf == first.node && x.success)),
-            "task {task}: relaxed node {} is not a successful leaf",
-            first.node
-        );
-        assert!(
-            !evs[..at].iter().any(|e| matches!(e, Event::Rollout(x) if x.stage == first.starved_stage && x.success)),
-            "task {task}: stage {} did not starve",
-            first.starved_stage
-        );
-        assert!(!evs[..at].iter().any(|e| matches!(e, Event::StageStarted(s) if s.node == first.node)));
+        for x in &r.relaxed {
+            relaxed_tasks += usize::from(std::ptr::eq(x, &r.relaxed[0]));
+            // The released node is a successful leaf of an earlier stage
+            // (the short stage's own predecessor, or upstream of it), not
+            // expanded before it was released.
+            assert!(x.from_stage < x.short_stage);
+            assert_eq!(log.nodes[&x.node].stage, x.from_stage + 1);
+            let at = evs
+                .iter()
+                .position(|e| matches!(e, Event::StageStarted(s) if s.node == x.node))
+                .expect("a relaxed parent is expanded");
+            assert!(
+                evs[..at].iter().any(|e| matches!(e, Event::Rollout(o) if o.leaf == x.node && o.success)),
+                "task {task}: relaxed node {} is not a successful leaf",
+                x.node
+            );
+            assert!(!evs[..at].iter().any(|e| matches!(e, Event::StageStarted(s) if s.node == x.node)));
+            // The short stage had received fewer than PARENTS_MIN parents
+            // before the relaxation released this one.
+            let before = evs[..at]
+                .iter()
+                .filter(|e| matches!(e, Event::StageStarted(s) if s.stage == x.short_stage))
+                .count();
+            assert!(before < PARENTS_MIN, "task {task}: stage {} had {before} parents", x.short_stage);
+        }
     }
     assert!(relaxed_tasks > 0, "no task relaxed");
+}
+
+/// A profile with only the named probabilities set.
+fn profile(set: &[(&str, f64)]) -> NoisyOracle {
+    let mut p = Profile::small();
+    p.name = "t".into();
+    for n in Profile::PROBABILITIES {
+        p.set(n, 0.0);
+    }
+    for (n, v) in set {
+        p.set(n, *v);
+    }
+    NoisyOracle { profile: p }
+}
+
+/// `collect` with a policy of the test's own.
+fn collect_with(n: u32, branching: u32, policy: &NoisyOracle, coach: &OracleCoach) -> (Vec<Event>, Vec<TreeReport>) {
+    let mut sink = VecSink::default();
+    let mut reports = Vec::new();
+    for t in Plan::round_robin(n).tasks() {
+        let spec = Arc::new(t.spec(SEED, true, Data::embedded()).unwrap());
+        let mut rec = Recorder::new("r", t.index, &mut sink);
+        let mut tr = TaskRun::new(&mut rec, spec, SEED, policy);
+        reports.push(collect_magma_gen(&mut tr, &t, branching, Some(coach)).unwrap());
+    }
+    (sink.0.into_iter().map(|(_, e)| e).collect(), reports)
+}
+
+#[test]
+fn b_samples_at_every_expanded_state_and_each_distinct_action_is_a_branch() {
+    let (events, _) = shared();
+    let log = index(events);
+    let mut policy_calls: BTreeMap<u64, usize> = BTreeMap::new();
+    for e in events {
+        if let Event::ModelCall(c) = e
+            && c.role == magma_schemas::events::Role::Policy
+        {
+            *policy_calls.entry(c.node).or_default() += 1;
+        }
+    }
+    let mut children: BTreeMap<u64, Vec<&Transition>> = BTreeMap::new();
+    for t in log.into.values() {
+        if log.nodes[&t.child].origin == Origin::PolicySample {
+            children.entry(t.node).or_default().push(t);
+        }
+    }
+    let mut branched = 0;
+    for (node, ts) in &children {
+        // Every state the policy acted in was expanded with B = 2 samples,
+        // once.
+        assert_eq!(policy_calls.get(node), Some(&2), "node {node}");
+        let mut actions: Vec<String> = ts.iter().map(|t| serde_json::to_string(&t.action).unwrap()).collect();
+        let n = actions.len();
+        actions.sort();
+        actions.dedup();
+        assert_eq!(actions.len(), n, "node {node}: the same action executed twice");
+        branched += usize::from(n > 1 && log.nodes[node].depth > 0 && !log.stages.contains_key(node));
+    }
+    assert!(branched > 10, "only {branched} states inside a stage branched");
+}
+
+#[test]
+fn the_coach_diagnoses_again_while_the_budget_allows() {
+    // A policy wrong at every decision, the same way every time, and a
+    // coach that is never wrong: each consultation fixes one decision, so a
+    // stage of n decisions needs n diagnoses along one lineage.
+    let policy = profile(&[("p_persist", 1.0)]);
+    let (events, reports) = collect_with(7, 1, &policy, &OracleCoach::infallible());
+    let log = index(&events);
+    let mut deepest = 0;
+    for e in &events {
+        let Event::Rollout(r) = e else { continue };
+        if !r.success {
+            continue;
+        }
+        let corrections = stage_path(&log, r.leaf)
+            .iter()
+            .filter(|t| log.nodes[&t.child].origin == Origin::CoachCorrection)
+            .count();
+        deepest = deepest.max(corrections);
+    }
+    assert!(deepest >= 3, "no successful branch with more than {deepest} corrections");
+    assert!(reports.iter().any(|r| r.stages_completed > 0));
+}
+
+#[test]
+fn a_recovery_after_an_ignored_execution_failure_can_complete_its_stage() {
+    // Blind to failed executions and wrong at every other decision, the
+    // same way every time: after a failed grasp the policy puts anyway,
+    // then errs again. The correction replaces the put; the recovery keeps
+    // it and grasps again from the state it left, one step more, which the
+    // perturbed stage's recovery allowance grants; later errors are
+    // corrected in turn. Some recovery must lie on a successful rollout.
+    let policy = profile(&[("p_blind", 1.0), ("p_persist", 1.0)]);
+    let (events, _) = collect_with(28, 1, &policy, &OracleCoach::infallible());
+    let log = index(&events);
+    let mut ok_edges = std::collections::BTreeSet::new();
+    let mut successful = std::collections::BTreeSet::new();
+    for e in &events {
+        match e {
+            Event::Rollout(r) if r.success => {
+                successful.insert(r.rollout);
+            }
+            Event::RolloutEdge(x) if successful.contains(&x.rollout) => {
+                ok_edges.insert(x.child);
+            }
+            _ => {}
+        }
+    }
+    let recoveries: Vec<&Node> = log.nodes.values().filter(|n| n.origin == Origin::CoachRecovery).collect();
+    let validated = recoveries.iter().filter(|n| ok_edges.contains(&n.node)).count();
+    assert!(validated > 0, "none of {} executed recoveries completed its stage", recoveries.len());
 }
 
 /// Delegates to the noisy oracle and keeps the chat of every sampled call.

@@ -4,8 +4,11 @@
 //! - `best-of-n` (Best-of-N Distillation): per stage, the policy runs from
 //!   the stage-start node until the stage closes; when it fails, generation
 //!   restarts from the beginning of that subgoal (the same stage-start node:
-//!   a clone of its `World`, so the stage's fixed perturbations hold) up to
-//!   `BEST_OF_N` attempts in all. The first action of every retry has origin
+//!   a clone of its `World`, so the stage's fixed perturbations hold), "up
+//!   to N times" with N = `BEST_OF_N` = 10 (Appendix "Best-of-N
+//!   Distillation": "retry a failed subgoal up to N times"; §5: "capped at
+//!   N = 10 retries"): the first attempt plus up to ten retries,
+//!   `BEST_OF_N_ATTEMPTS` = 11 in all. The first action of every retry has origin
 //!   `Retry`, and each retry samples with its own seed (derived from the
 //!   node's policy seed and the attempt), so attempts differ. The task
 //!   continues from the first successful attempt's leaf (the successful
@@ -17,11 +20,14 @@
 //!   successful rollouts is a selection done later over the lake; the lake
 //!   keeps everything); with `B > 1`, the `magma-gen` expansion control
 //!   (release, relaxation, bounds) with the coach off.
-//! - `no-coach` (the "No Coaching" ablation): `magma-gen` without a coach,
-//!   whatever `--coach` says (`run.json` records `coach = "none"`).
+//! - `no-coach` (the "No Coaching" ablation): in the paper its row equals
+//!   "Best-of-N Distill." with the 4B rollout policy (Table 4 against
+//!   Table 1), so it is `best-of-n` with the small policy: the same retries,
+//!   no coach whatever `--coach` says (`run.json` records `coach = "none"`).
 //!
 //! The policy is `--policy` (`noisy-oracle:large` for `expert` and
-//! the expert best-of-n variant, `noisy-oracle:small` for on-policy best-of-n).
+//! the expert best-of-n variant, `noisy-oracle:small` for on-policy
+//! best-of-n and `no-coach`).
 
 use magma_replay::rng::derive_seed;
 use magma_schemas::events::Origin;
@@ -31,8 +37,10 @@ use crate::error::Result;
 use crate::magma_gen::{TreeReport, collect_magma_gen};
 use crate::plan::PlannedTask;
 
-/// Attempts per subgoal in `best-of-n` (the first plus up to nine retries).
+/// N of Best-of-N: retries of a failed subgoal in `best-of-n` and `no-coach`.
 pub const BEST_OF_N: u32 = 10;
+/// Attempts per subgoal: the first plus up to `BEST_OF_N` retries.
+pub const BEST_OF_N_ATTEMPTS: u32 = 1 + BEST_OF_N;
 
 /// What `best-of-n` did for one task.
 #[derive(Clone, Debug, Default, PartialEq, Eq)]
@@ -74,7 +82,7 @@ pub fn collect_best_of_n(tr: &mut TaskRun<'_, '_>, planned: &PlannedTask) -> Res
         let stage = start.world.stage();
         let mut next = None;
         let mut k = 0;
-        while k < BEST_OF_N && next.is_none() {
+        while k < BEST_OF_N_ATTEMPTS && next.is_none() {
             let (leaf, success) = attempt(tr, &start, k)?;
             if success {
                 next = Some(leaf);
@@ -101,10 +109,6 @@ pub fn collect_expert(tr: &mut TaskRun<'_, '_>, planned: &PlannedTask, branching
     collect_magma_gen(tr, planned, branching, None)
 }
 
-/// The `no-coach` ablation on one task: magma-gen without a coach.
-pub fn collect_no_coach(tr: &mut TaskRun<'_, '_>, planned: &PlannedTask, branching: u32) -> Result<TreeReport> {
-    collect_magma_gen(tr, planned, branching, None)
-}
 
 #[cfg(test)]
 mod tests {
@@ -117,12 +121,17 @@ mod tests {
     use super::*;
     use crate::batch::VecSink;
     use crate::coach::OracleCoach;
-    use crate::policy::{LARGE, NoisyOracle, Profile};
+    use crate::policy::{NoisyOracle, Profile};
     use crate::record::Recorder;
 
     /// A large profile that slips on a rule in every stage and makes no other error.
     fn always_slipping() -> NoisyOracle {
-        NoisyOracle { profile: Profile { p_rule_slip: 1.0, p_error: 0.0, p_ignore_failure: 0.0, ..LARGE } }
+        let mut profile = Profile::large();
+        for p in Profile::PROBABILITIES {
+            profile.set(p, 0.0);
+        }
+        profile.p_rule_slip = 1.0;
+        NoisyOracle { profile }
     }
 
     fn planned(index: u32) -> PlannedTask {
@@ -153,7 +162,7 @@ mod tests {
                 continue;
             }
             // Every attempt failed, and each began with the same slipped move.
-            assert_eq!(attempts, BEST_OF_N);
+            assert_eq!(attempts, BEST_OF_N_ATTEMPTS);
             let start = sink.0.iter().find_map(|(_, e)| match e {
                 Event::StageStarted(s) if s.stage == stage => Some(s.node),
                 _ => None,
@@ -166,7 +175,7 @@ mod tests {
                     _ => None,
                 })
                 .collect();
-            assert_eq!(firsts.len(), BEST_OF_N as usize, "task {index}");
+            assert_eq!(firsts.len(), BEST_OF_N_ATTEMPTS as usize, "task {index}");
             assert!(firsts.iter().all(|a| *a == firsts[0]), "task {index}: attempts differ: {firsts:?}");
             // magma-gen's coach corrects the slipped step: the stage is covered.
             let mut sink = VecSink(Vec::new());

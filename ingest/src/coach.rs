@@ -103,6 +103,17 @@ pub struct Proposal {
     pub action: Action,
 }
 
+/// What AutoTraj's one repair call returns (Appendix "AutoTraj-adapted":
+/// the failed trajectory in, "a complete corrected trajectory in one pass"
+/// out): the diagnosis, and the corrected remainder of the failed stage,
+/// from step `l` on (the first action replaces `a^l`; the prefix before `l`
+/// is kept as it was).
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Repair {
+    pub diagnosis: Diagnosis,
+    pub actions: Vec<Action>,
+}
+
 pub trait Coach: Send + Sync {
     /// The model name logged with every call.
     fn model(&self) -> String;
@@ -122,6 +133,13 @@ pub trait Coach: Send + Sync {
         seed: u64,
     ) -> (Vec<Proposal>, Option<Exchange>) {
         (self.propose(stage, diagnosis, seed), None)
+    }
+    /// AutoTraj's repair: diagnosis and corrected remainder in one call,
+    /// never executed.
+    fn repair(&self, stage: &FailedStage<'_>, seed: u64) -> Repair;
+    /// `repair` with what a served model's call exchanged (logged whole).
+    fn repair_logged(&self, stage: &FailedStage<'_>, seed: u64) -> (Repair, Option<Exchange>) {
+        (self.repair(stage, seed), None)
     }
 }
 
@@ -290,6 +308,33 @@ impl Coach for OracleCoach {
         }
         out
     }
+
+    /// The diagnosis and correction the two-call consultation would give
+    /// (the same draws), then the rest of the stage as the privileged coach
+    /// imagines it: the expert's moves from the corrected state, executed
+    /// nominally (`World::imagined`: the coach knows the task, not the
+    /// perturbations still to come), up to the stage's close.
+    fn repair(&self, stage: &FailedStage<'_>, seed: u64) -> Repair {
+        let diagnosis = self.diagnose(stage, seed);
+        let l = (diagnosis.step as usize).min(stage.steps.len() - 1);
+        let parent = &stage.steps[l].parent.world;
+        let correction = self
+            .propose(stage, &diagnosis, seed)
+            .into_iter()
+            .find(|p| p.kind == CandidateKind::Correction)
+            .map_or_else(|| parent.expert_action(), |p| p.action);
+        let mut world = parent.imagined();
+        let limit = (world.steps_budget() + magma_replay::STAGE_STEPS_SLACK) as usize;
+        let mut actions = vec![correction];
+        loop {
+            let out = world.step(actions.last().expect("a first action"));
+            if out.closed.is_some() || actions.len() >= limit {
+                break;
+            }
+            actions.push(world.expert_action());
+        }
+        Repair { diagnosis, actions }
+    }
 }
 
 /// A schema-valid call of a random tool with arguments drawn from the task's
@@ -403,6 +448,21 @@ pub fn consult(tr: &mut TaskRun<'_, '_>, coach: &dyn Coach, stage: &FailedStage<
     let answer = json!({ "candidates": proposals });
     let c1 = log_call(tr, stage.steps[l].parent.id, Role::CoachCorrection, &model, request, answer, exchange)?;
     Ok(Coached { diagnosis, proposals, calls: [c0, c1] })
+}
+
+/// Asks `coach` for AutoTraj's repair of a failed stage, one call, logged as
+/// a `coach_repair` model call about the failed leaf; returns the repair
+/// and the call's id. Seeded from (run seed, failed leaf), as `consult`.
+pub fn consult_repair(tr: &mut TaskRun<'_, '_>, coach: &dyn Coach, stage: &FailedStage<'_>) -> Result<(Repair, u64)> {
+    let leaf = stage.leaf().id;
+    let seed = derive_seed(tr.run_seed, "coach", leaf);
+    let model = coach.model();
+    let mut request = diagnosis_request(&model, stage);
+    request["prompt"] = json!("repair");
+    let (repair, exchange) = coach.repair_logged(stage, seed);
+    let answer = serde_json::to_value(&repair).expect("a repair serializes");
+    let call = log_call(tr, leaf, Role::CoachRepair, &model, request, answer, exchange)?;
+    Ok((repair, call))
 }
 
 /// Logs one coach model call about `node`; returns its id.

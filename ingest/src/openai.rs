@@ -27,7 +27,7 @@ use magma_schemas::events::CandidateKind;
 use magma_schemas::{Action, FeedbackStatus, ToolSpec, canonical_json};
 use serde_json::{Value, json};
 
-use crate::coach::{Coach, Diagnosis, FailedStage, Proposal, StageStep};
+use crate::coach::{Coach, Diagnosis, FailedStage, Proposal, Repair, StageStep};
 use crate::error::{Error, Result};
 use crate::policy::{Policy, PolicyRequest, Sample};
 use crate::prompts::Prompts;
@@ -554,6 +554,60 @@ fn coach_action(v: &Value, tools: &[ToolSpec]) -> std::result::Result<Option<Act
     Ok(Some(Action::Turn { text, call }))
 }
 
+/// The variables the diagnosis and repair prompts share: the failed stage,
+/// its failure category and the privileged task.
+fn failed_stage_vars(stage: &FailedStage<'_>) -> BTreeMap<&'static str, String> {
+    let start = stage.start();
+    let j = stage.verdict.stage as usize;
+    let steps: Vec<String> = stage
+        .steps
+        .iter()
+        .enumerate()
+        .map(|(i, s)| {
+            let validity = if s.outcome.valid { "valid" } else { "invalid" };
+            let class = s.outcome.error.map(|c| format!(", {}", c.name())).unwrap_or_default();
+            format!("{i}: {} -> {} [{validity}{class}]", s.action.render(), feedback_text(s))
+        })
+        .collect();
+    BTreeMap::from([
+        ("instruction", start.world.spec().instruction(j)),
+        ("failure_class", stage.failure_class().map_or("unknown", |c| c.name()).to_string()),
+        (
+            "verdict",
+            if stage.verdict.detail.is_empty() { "the subgoal failed".into() } else { stage.verdict.detail.clone() },
+        ),
+        ("privileged", canonical_json(&start.world.latent())),
+        ("steps", steps.join("\n")),
+        ("step_max", (stage.steps.len() - 1).to_string()),
+    ])
+}
+
+/// The diagnosis in a coach's answer, or the fallback to the step where the
+/// failure showed (re-execution decides whether a proposal there helps),
+/// noted as the exchange's parse error.
+fn diagnosis_of(stage: &FailedStage<'_>, parsed: std::result::Result<&Value, String>, ex: &mut Exchange) -> Diagnosis {
+    let n = stage.steps.len();
+    let got = parsed.and_then(|v| {
+        let step = v.get("step").and_then(Value::as_u64).ok_or("no integer \"step\"")?;
+        if step as usize >= n {
+            return Err(format!("step {step} is outside the subgoal (0 to {})", n - 1));
+        }
+        let text = v.get("diagnosis").and_then(Value::as_str).unwrap_or("").to_string();
+        Ok((step as u32, text))
+    });
+    match got {
+        Ok((step, text)) => Diagnosis { failure_class: stage.failure_class(), step, diagnosis: text },
+        Err(e) => {
+            ex.parse_error = Some(e.clone());
+            Diagnosis {
+                failure_class: stage.failure_class(),
+                step: (n - 1) as u32,
+                diagnosis: format!("(no usable diagnosis: {e}; defaulting to the last step)"),
+            }
+        }
+    }
+}
+
 impl OpenAiCoach {
     pub fn parse(spec: &str) -> Result<OpenAiCoach> {
         Ok(OpenAiCoach { client: Client::new(Endpoint::parse(spec)?, Settings::from_env()?) })
@@ -588,57 +642,44 @@ impl Coach for OpenAiCoach {
     }
 
     fn diagnose_logged(&self, stage: &FailedStage<'_>, seed: u64) -> (Diagnosis, Option<Exchange>) {
-        let start = stage.start();
-        let j = stage.verdict.stage as usize;
-        let steps: Vec<String> = stage
-            .steps
-            .iter()
-            .enumerate()
-            .map(|(i, s)| {
-                let validity = if s.outcome.valid { "valid" } else { "invalid" };
-                let class = s.outcome.error.map(|c| format!(", {}", c.name())).unwrap_or_default();
-                format!("{i}: {} -> {} [{validity}{class}]", s.action.render(), feedback_text(s))
-            })
-            .collect();
-        let vars = BTreeMap::from([
-            ("instruction", start.world.spec().instruction(j)),
-            ("failure_class", stage.failure_class().map_or("unknown", |c| c.name()).to_string()),
-            (
-                "verdict",
-                if stage.verdict.detail.is_empty() {
-                    "the subgoal failed".into()
-                } else {
-                    stage.verdict.detail.clone()
-                },
-            ),
-            ("privileged", canonical_json(&start.world.latent())),
-            ("steps", steps.join("\n")),
-            ("step_max", (stage.steps.len() - 1).to_string()),
-        ]);
+        let vars = failed_stage_vars(stage);
         let (mut ex, parsed) = self.ask("coach_diagnosis", &vars, derive_seed(seed, "diagnosis", 0));
-        let n = stage.steps.len();
-        let got = parsed.and_then(|v| {
-            let step = v.get("step").and_then(Value::as_u64).ok_or("no integer \"step\"")?;
-            if step as usize >= n {
-                return Err(format!("step {step} is outside the subgoal (0 to {})", n - 1));
-            }
-            let text = v.get("diagnosis").and_then(Value::as_str).unwrap_or("").to_string();
-            Ok((step as u32, text))
-        });
-        let diagnosis = match got {
-            Ok((step, text)) => Diagnosis { failure_class: stage.failure_class(), step, diagnosis: text },
-            // Fallback: the step where the failure showed; re-execution
-            // decides whether a proposal there helps.
-            Err(e) => {
-                ex.parse_error = Some(e.clone());
-                Diagnosis {
-                    failure_class: stage.failure_class(),
-                    step: (n - 1) as u32,
-                    diagnosis: format!("(no usable diagnosis: {e}; defaulting to the last step)"),
+        let diagnosis = diagnosis_of(stage, parsed.as_ref().map_err(Clone::clone), &mut ex);
+        (diagnosis, Some(ex))
+    }
+
+    fn repair(&self, stage: &FailedStage<'_>, seed: u64) -> Repair {
+        self.repair_logged(stage, seed).0
+    }
+
+    /// One call: the diagnosis and the corrected remainder. An unusable
+    /// diagnosis falls back to the last step; actions outside the tool
+    /// schema end the remainder there (the parse error says where).
+    fn repair_logged(&self, stage: &FailedStage<'_>, seed: u64) -> (Repair, Option<Exchange>) {
+        let mut vars = failed_stage_vars(stage);
+        let schemas: Vec<Value> = stage.tools.iter().map(ToolSpec::json_schema).collect();
+        vars.insert("tools", serde_json::to_string(&schemas).expect("tools"));
+        let (mut ex, parsed) = self.ask("coach_repair", &vars, derive_seed(seed, "repair", 0));
+        let diagnosis = diagnosis_of(stage, parsed.as_ref().map_err(Clone::clone), &mut ex);
+        let mut actions = Vec::new();
+        if let Ok(v) = &parsed {
+            let steps = v.get("trajectory").and_then(Value::as_array).map_or(&[][..], Vec::as_slice);
+            for (i, a) in steps.iter().enumerate() {
+                match coach_action(a, stage.tools) {
+                    Ok(Some(action)) => actions.push(action),
+                    Ok(None) => break,
+                    Err(e) => {
+                        let note = format!("trajectory step {i} skipped and the rest with it: {e}");
+                        ex.parse_error = Some(ex.parse_error.take().map_or(note.clone(), |p| format!("{p}; {note}")));
+                        break;
+                    }
                 }
             }
-        };
-        (diagnosis, Some(ex))
+            if steps.is_empty() && ex.parse_error.is_none() {
+                ex.parse_error = Some("no \"trajectory\"".into());
+            }
+        }
+        (Repair { diagnosis, actions }, Some(ex))
     }
 
     fn propose_logged(

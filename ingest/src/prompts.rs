@@ -21,6 +21,7 @@ pub const EMBEDDED: &[(&str, &str, &str)] = &[
         "data/prompts/coach_correction.toml",
         include_str!("../../data/prompts/coach_correction.toml"),
     ),
+    ("coach_repair", "data/prompts/coach_repair.toml", include_str!("../../data/prompts/coach_repair.toml")),
     ("simuser", "data/prompts/simuser.toml", include_str!("../../data/prompts/simuser.toml")),
 ];
 

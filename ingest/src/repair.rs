@@ -22,22 +22,30 @@
 //!   visible, `diagnosed_step` that step's index in the stage.
 //! - `autotraj` (AutoTraj-adapted): one expert rollout per task (the
 //!   `--policy`, `noisy-oracle:large` in the paper); when a stage fails, the
-//!   coach repairs the completed failed trajectory once, post hoc (the usual
-//!   `coach_diagnosis` and `coach_correction` calls), and the repair is
-//!   logged as an intervention whose candidates are never executed
-//!   (`child` = None): the simulator is not restored. `leaf` is the failed
-//!   leaf and `diagnosed_step` the step the repair replaces, so the repaired
-//!   trajectory is the failed one's prefix before that step plus the
-//!   candidate. The task stops at the failed stage.
+//!   coach repairs the completed failed trajectory once, post hoc, in one
+//!   call (`Coach::repair`, role `coach_repair`): the diagnosed first faulty
+//!   step `l` and "a complete corrected trajectory in one pass", the
+//!   remainder of the stage from `l` on. Nothing is executed and the
+//!   simulator is not restored: the repair is logged as an intervention whose
+//!   one candidate is the remainder's first action, a correction at the
+//!   parent of step `l` with no child (`leaf` the failed leaf,
+//!   `diagnosed_step` = `l`), and each later action of the remainder as a
+//!   `repair_step` event with the chat it would have been given, built by
+//!   stepping the corrected actions through the coach's imagination of the
+//!   state (`World::imagined`: nominal execution, no perturbation; so the
+//!   imagined feedback always reports success, as an unvalidated repair
+//!   assumes). The repaired trajectory, the failed one's prefix before `l`
+//!   plus the remainder, becomes labels; the task stops at the failed stage.
 
 use magma_replay::episode::{StageVerdict, StepOutcome};
 use magma_replay::rng::derive_seed;
-use magma_schemas::events::{Candidate, CandidateKind, Event, Intervention, Origin, Role};
+use magma_schemas::chat::{render_raw, step_messages};
+use magma_schemas::events::{Candidate, CandidateKind, Event, Intervention, Origin, RepairStep, Role};
 use magma_schemas::{Action, FailureClass};
 use serde_json::json;
 
 use crate::coach::{
-    Coach, Diagnosis, FailedStage, StageStep, consult, correction_request, intervention, log_call, proposal_raw,
+    Coach, Diagnosis, FailedStage, StageStep, consult_repair, correction_request, log_call, proposal_raw,
 };
 use crate::collect::{NodeRef, TaskRun};
 use crate::error::Result;
@@ -214,7 +222,66 @@ pub struct AutotrajReport {
     pub stages_succeeded: u32,
     /// Post-hoc repairs (one per failed trajectory, so 0 or 1).
     pub repairs: u64,
-    pub candidates: u64,
+    /// Actions of the corrected remainder (the candidate and the repair steps).
+    pub repaired_steps: u64,
+}
+
+/// Logs the repair of the failed stage `steps` as an intervention (its
+/// first action the one candidate, never executed) and one `repair_step`
+/// per later action, each with the chat the coach's imagination of the
+/// state gives it. Returns the number of actions logged.
+fn log_repair(tr: &mut TaskRun<'_, '_>, coach: &dyn Coach, steps: &[Step], verdict: &StageVerdict) -> Result<u64> {
+    let tools = tr.tools.clone();
+    let stage = FailedStage { tools: &tools, steps: stage_steps(steps), verdict };
+    let (repair, call) = consult_repair(tr, coach, &stage)?;
+    let l = (repair.diagnosis.step as usize).min(steps.len() - 1);
+    let from = &steps[l].parent;
+    let candidates: Vec<Candidate> = repair
+        .actions
+        .first()
+        .map(|a| Candidate { kind: CandidateKind::Correction, node: from.id, action: a.clone(), child: None })
+        .into_iter()
+        .collect();
+    let id = tr.rec.next_intervention();
+    tr.rec.emit(Event::Intervention(Intervention {
+        run: tr.rec.run.clone(),
+        task: tr.rec.task,
+        intervention: id,
+        leaf: stage.leaf().id,
+        stage: verdict.stage,
+        failure_class: repair.diagnosis.failure_class,
+        diagnosed_step: l as u32,
+        diagnosis: repair.diagnosis.diagnosis.clone(),
+        candidates,
+        model_calls: vec![call],
+    }))?;
+    let mut imagined = from.world.imagined();
+    let mut prompt = Vec::new();
+    let mut logged = 0;
+    for (k, action) in repair.actions.iter().enumerate() {
+        if imagined.done() || imagined.stage() != verdict.stage {
+            break;
+        }
+        let raw = render_raw(action);
+        if k > 0 {
+            tr.rec.emit(Event::RepairStep(RepairStep {
+                run: tr.rec.run.clone(),
+                task: tr.rec.task,
+                intervention: id,
+                stage: verdict.stage,
+                position: k as u32,
+                node: from.id,
+                prompt: prompt.clone(),
+                raw: raw.clone(),
+                action: action.clone(),
+            }))?;
+        }
+        logged += 1;
+        let outcome = imagined.step(action);
+        let obs = imagined.observation_after(&outcome);
+        prompt.extend(step_messages(action, &raw, from.depth + k as u32, &obs, outcome.closed.is_some()));
+    }
+    Ok(logged)
 }
 
 /// The `autotraj` collector on one task.
@@ -230,21 +297,7 @@ pub fn collect_autotraj(tr: &mut TaskRun<'_, '_>, planned: &PlannedTask, coach: 
             let edges: Vec<(u64, u64)> = steps.iter().map(|s| (s.parent.id, s.child.id)).collect();
             tr.rollout(steps[0].parent.id, &edges, child.id, &v)?;
             if !v.success {
-                let tools = tr.tools.clone();
-                let stage = FailedStage { tools: &tools, steps: stage_steps(&steps), verdict: &v };
-                let coached = consult(tr, coach, &stage)?;
-                let l = coached.step(&stage);
-                let mut candidates = Vec::new();
-                for p in &coached.proposals {
-                    let node = match p.kind {
-                        CandidateKind::Correction => steps[l].parent.id,
-                        CandidateKind::Recovery if steps[l].outcome.closed.is_none() => steps[l].child.id,
-                        CandidateKind::Recovery => continue,
-                    };
-                    candidates.push(Candidate { kind: p.kind, node, action: p.action.clone(), child: None });
-                }
-                report.candidates += candidates.len() as u64;
-                intervention(tr, &stage, &coached, candidates)?;
+                report.repaired_steps += log_repair(tr, coach, &steps, &v)?;
                 report.repairs += 1;
                 break;
             }

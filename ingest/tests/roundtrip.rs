@@ -177,12 +177,23 @@ fn samples() -> Vec<Event> {
             steps: 2,
         }),
         Event::RolloutEdge(RolloutEdge {
-            run,
+            run: run.clone(),
             task: 2,
             rollout: task_scoped_id(2, 0),
             node: task_scoped_id(2, 0),
             child: task_scoped_id(2, 1),
             stage: 0,
+        }),
+        Event::RepairStep(RepairStep {
+            run,
+            task: 2,
+            intervention: task_scoped_id(2, 0),
+            stage: 0,
+            position: 1,
+            node: task_scoped_id(2, 1),
+            prompt: vec![magma_schemas::chat::ChatMessage::new("assistant", "grasping again")],
+            raw: "raw".into(),
+            action: act.clone(),
         }),
     ]
 }

@@ -8,8 +8,9 @@
 -- source = 'label': the two collectors that keep unvalidated supervision.
 -- `no-reexec` keeps the coach's candidates as labels without executing
 -- them; `autotraj` keeps its one post-hoc repair of a failed expert
--- trajectory together with that trajectory's steps before the diagnosed
--- step. A label never replaces a validated selection of the same state, and
+-- trajectory (the corrected remainder: its first action, the correction
+-- candidate, and the later ones, `repair_steps`) together with that
+-- trajectory's steps before the diagnosed step. A label never replaces a validated selection of the same state, and
 -- of several labels at one state the earliest (smallest intervention, then
 -- correction before recovery, then the smallest child) is kept. A label's
 -- `child` is the logged transition it came from (the autotraj prefix) or
@@ -78,6 +79,17 @@ ranked AS (
                                       p.intervention, p.kind_order, p.child) AS prev_node
     FROM pick p
 )
-SELECT run, task, stage, node, child, origin, source, rollouts, successes, succ, intervention, label_action
+SELECT run, task, stage, node, child, origin, source, rollouts, successes, succ, intervention, label_action,
+       CAST(NULL AS INT) AS repair_position
 FROM ranked
 WHERE prev_node IS NULL OR prev_node <> node OR prev_run <> run
+UNION ALL
+-- The rest of an autotraj repair: each later action of the corrected
+-- remainder is a label for a state the simulator never reached, so it
+-- competes with nothing; `node` is the logged state the remainder starts
+-- from and `repair_position` its place in the remainder (its chat is the
+-- repair step's `prompt` after the chat at `node`).
+SELECT r.run, r.task, r.stage, r.node, CAST(NULL AS BIGINT) AS child, 'repair' AS origin, 'label' AS source,
+       CAST(NULL AS BIGINT) AS rollouts, CAST(NULL AS BIGINT) AS successes, CAST(NULL AS DOUBLE) AS succ,
+       r.intervention, r.action AS label_action, r.position AS repair_position
+FROM repair_steps r

@@ -118,6 +118,7 @@ pub fn sft_schema() -> SchemaRef {
         Field::new("successes", I64, true),
         Field::new("succ", F, true),
         Field::new("intervention", I64, true),
+        Field::new("repair_position", I32, true),
         Field::new("prompt_call", I64, true),
         Field::new("action_call", I64, true),
     ]))
@@ -187,14 +188,17 @@ pub fn export_sft(
         session,
         &format!(
             "SELECT s.task, s.stage, s.node, s.child, s.origin, s.source, s.rollouts, s.successes, s.succ,
-                    s.intervention, s.label_action, tk.scenario, tk.block, n.depth,
+                    s.intervention, s.label_action, s.repair_position, rp.prompt AS repair_prompt,
+                    tk.scenario, tk.block, n.depth,
                     t.raw, t.action_kind, t.text, t.tool_name, t.tool_arguments, t.model_call AS action_call
              FROM selected s
              JOIN tasks tk ON tk.run = s.run AND tk.task = s.task
              JOIN nodes n ON n.run = s.run AND n.node = s.node
              LEFT JOIN transitions t ON t.run = s.run AND t.node = s.node AND t.child = s.child
+             LEFT JOIN repair_steps rp ON rp.run = s.run AND rp.intervention = s.intervention
+                                      AND rp.position = s.repair_position
              WHERE s.run = {run_q}
-             ORDER BY s.task, s.node"
+             ORDER BY s.task, s.node, s.repair_position NULLS FIRST"
         ),
     )?;
     // The first policy (or expert) call in each selected state names the
@@ -259,7 +263,7 @@ pub fn export_sft(
         let node = int(r, "node").expect("node");
         let task = int(r, "task").expect("task");
         let tools = tools.get(&task).ok_or_else(|| Error::Usage(format!("run {run:?} has no task {task}")))?;
-        let (prompt, prompt_call) = match prompts.get(&node) {
+        let (mut prompt, prompt_call) = match prompts.get(&node) {
             Some((call, msgs)) => (msgs.clone(), Some(*call)),
             None => {
                 let s = node_state(session.lake(), run, node as u64)?;
@@ -267,8 +271,19 @@ pub fn export_sft(
                 (s.history, None)
             }
         };
+        // A later step of an autotraj repair: the chat at the node its
+        // remainder starts from, then the repaired turns before it.
+        let position = int(r, "repair_position");
+        if position.is_some() {
+            let more = text(r, "repair_prompt").ok_or_else(|| {
+                Error::Usage(format!("repair step {position:?} of intervention {:?} has no prompt", r.get("intervention")))
+            })?;
+            let more: Vec<ChatMessage> = serde_json::from_str(&more)
+                .map_err(|e| Error::Usage(format!("prompt of repair step {position:?}: {e}")))?;
+            prompt.extend(more);
+        }
         let (action, raw) = action_of(r)?;
-        let depth = int(r, "depth").expect("depth");
+        let depth = int(r, "depth").expect("depth") + position.unwrap_or(0);
         let completion = action_message(&action, &raw, &format!("call_{depth}"));
         let scenario = text(r, "scenario").unwrap_or_default();
         let origin = text(r, "origin").unwrap_or_default();
@@ -291,6 +306,7 @@ pub fn export_sft(
             "successes": int(r, "successes"),
             "succ": r.get("succ").and_then(Value::as_f64),
             "intervention": int(r, "intervention"),
+            "repair_position": position,
             "prompt_call": prompt_call,
             "action_call": int(r, "action_call"),
         }));
@@ -403,7 +419,9 @@ fn dataset_card(run: &str, config: &Value, report: &ExportReport, format: Export
          - lineage: `run`, `task`, `stage`, `node` (the state), `child` (the transition taken; null\n  \
          for an unexecuted label), `scenario`, `block`, `origin` (policy_sample, coach_correction,\n  \
          coach_recovery, retry, repair), `source` (validated or label), `rollouts`, `successes`,\n  \
-         `succ`, `intervention`, `prompt_call` and `action_call` (model-call ids in the lake).\n\n\
+         `succ`, `intervention`, `repair_position` (an autotraj repair's later steps: a state never\n  \
+         reached, whose prompt goes on from `node`'s with the repaired turns), `prompt_call` and\n  \
+         `action_call` (model-call ids in the lake).\n\n\
          Rebuild any row's state with `magma replay state --lake LAKE --run RUN --node NODE`.\n",
     );
     s

@@ -14,7 +14,7 @@ use crate::{Action, FailureClass, Feedback, ToolCall};
 
 /// Version of the event schemas; stored in `lake.json`, `run.json` and
 /// every channel's metadata.
-pub const EVENTS_VERSION: u32 = 2;
+pub const EVENTS_VERSION: u32 = 3;
 
 /// Nanoseconds of the deterministic clock's origin (2026-01-01T00:00:00Z).
 pub const LOG_EPOCH_NS: u64 = 1_767_225_600_000_000_000;
@@ -85,6 +85,8 @@ pub enum Role {
     Policy,
     CoachDiagnosis,
     CoachCorrection,
+    /// AutoTraj's one call: diagnosis and corrected remainder at once.
+    CoachRepair,
     Simuser,
     Expert,
 }
@@ -95,6 +97,7 @@ impl Role {
             Role::Policy => "policy",
             Role::CoachDiagnosis => "coach_diagnosis",
             Role::CoachCorrection => "coach_correction",
+            Role::CoachRepair => "coach_repair",
             Role::Simuser => "simuser",
             Role::Expert => "expert",
         }
@@ -301,6 +304,30 @@ pub struct RolloutEdge {
     pub stage: u32,
 }
 
+/// One step of an unexecuted repaired trajectory (`autotraj`) after its
+/// first action: a label for a state the simulator never reached. The
+/// repair's first action is the intervention's correction candidate, at a
+/// logged node; the coach's corrected remainder goes on from there in its
+/// imagination (`World::imagined`: nominal execution), and each later step
+/// is one of these, with the chat it would have been given.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct RepairStep {
+    pub run: String,
+    pub task: u32,
+    /// The intervention whose correction the remainder continues.
+    pub intervention: u64,
+    pub stage: u32,
+    /// Index in the corrected remainder (1: the step after the correction).
+    pub position: u32,
+    /// The logged state the remainder starts from (the correction's node).
+    pub node: u64,
+    /// The messages that follow the chat at `node` in this step's prompt:
+    /// the earlier repaired turns and their imagined feedback.
+    pub prompt: Vec<crate::chat::ChatMessage>,
+    pub raw: String,
+    pub action: Action,
+}
+
 /// Any event, tagged by kind.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "kind", rename_all = "snake_case")]
@@ -315,6 +342,7 @@ pub enum Event {
     Intervention(Intervention),
     Rollout(Rollout),
     RolloutEdge(RolloutEdge),
+    RepairStep(RepairStep),
 }
 
 /// The event kinds, with their channel topic and table name.
@@ -330,10 +358,11 @@ pub enum EventKind {
     Intervention,
     Rollout,
     RolloutEdge,
+    RepairStep,
 }
 
 impl EventKind {
-    pub const ALL: [EventKind; 10] = [
+    pub const ALL: [EventKind; 11] = [
         EventKind::RunStarted,
         EventKind::TaskStarted,
         EventKind::StageStarted,
@@ -344,6 +373,7 @@ impl EventKind {
         EventKind::Intervention,
         EventKind::Rollout,
         EventKind::RolloutEdge,
+        EventKind::RepairStep,
     ];
 
     /// snake_case name of the kind (the MCAP schema name).
@@ -359,6 +389,7 @@ impl EventKind {
             EventKind::Intervention => "intervention",
             EventKind::Rollout => "rollout",
             EventKind::RolloutEdge => "rollout_edge",
+            EventKind::RepairStep => "repair_step",
         }
     }
 
@@ -380,6 +411,7 @@ impl EventKind {
             EventKind::Intervention => "interventions",
             EventKind::Rollout => "rollouts",
             EventKind::RolloutEdge => "rollout_edges",
+            EventKind::RepairStep => "repair_steps",
         }
     }
 
@@ -404,6 +436,7 @@ impl EventKind {
             EventKind::Intervention => schemars::schema_for!(Intervention),
             EventKind::Rollout => schemars::schema_for!(Rollout),
             EventKind::RolloutEdge => schemars::schema_for!(RolloutEdge),
+            EventKind::RepairStep => schemars::schema_for!(RepairStep),
         };
         serde_json::to_value(s).expect("schema serializes")
     }
@@ -422,6 +455,7 @@ impl Event {
             Event::Intervention(_) => EventKind::Intervention,
             Event::Rollout(_) => EventKind::Rollout,
             Event::RolloutEdge(_) => EventKind::RolloutEdge,
+            Event::RepairStep(_) => EventKind::RepairStep,
         }
     }
 
@@ -447,6 +481,7 @@ impl Event {
             Event::Intervention(e) => serde_json::to_writer(w, e),
             Event::Rollout(e) => serde_json::to_writer(w, e),
             Event::RolloutEdge(e) => serde_json::to_writer(w, e),
+            Event::RepairStep(e) => serde_json::to_writer(w, e),
         }
         .expect("events serialize")
     }
@@ -464,6 +499,7 @@ impl Event {
             EventKind::Intervention => Event::Intervention(serde_json::from_slice(data)?),
             EventKind::Rollout => Event::Rollout(serde_json::from_slice(data)?),
             EventKind::RolloutEdge => Event::RolloutEdge(serde_json::from_slice(data)?),
+            EventKind::RepairStep => Event::RepairStep(serde_json::from_slice(data)?),
         })
     }
 
@@ -479,6 +515,7 @@ impl Event {
             Event::Intervention(e) => &e.run,
             Event::Rollout(e) => &e.run,
             Event::RolloutEdge(e) => &e.run,
+            Event::RepairStep(e) => &e.run,
         }
     }
 }

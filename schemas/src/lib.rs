@@ -19,8 +19,12 @@ use serde::{Deserialize, Serialize};
 /// state hash (2026-12-16) and the transitions' `action_digest` column. 3:
 /// the `chat_messages` table, logged once per message, which model calls
 /// name by id (`model_calls.messages`) instead of carrying their chat; the
-/// tasks' `tools`.
-pub const FORMAT_VERSION: u32 = 3;
+/// tasks' `tools`. 4 (the Table 2 protocol, 2026-12-17): the stage budget's
+/// recovery allowance (`replay::RECOVERY_ALLOWANCE`, so state hashes of
+/// perturbed stages change), the `repair_steps` table and the `coach_repair`
+/// role (AutoTraj's one-call repair), `no-coach` as Best-of-N with the
+/// small policy.
+pub const FORMAT_VERSION: u32 = 4;
 
 /// The seven scenarios of the paper's Appendix "Scenario Definitions".
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]

@@ -293,6 +293,15 @@ pub fn schema(kind: EventKind) -> Arc<Schema> {
         EventKind::RolloutEdge => {
             vec![f("rollout", I64, false), f("node", I64, false), f("child", I64, false), f("stage", I32, false)]
         }
+        EventKind::RepairStep => vec![
+            f("intervention", I64, false),
+            f("stage", I32, false),
+            f("position", I32, false),
+            f("node", I64, false),
+            f("prompt", S, false),
+            f("raw", S, false),
+            f("action", S, false),
+        ],
     });
     fields.push(f("log_time", ts(), false));
     Arc::new(Schema::new(fields))
@@ -467,6 +476,16 @@ pub fn write_row(event: &Event, log_time_ns: u64, out: &mut impl RowSink) {
             out.i64(e.node as i64);
             out.i64(e.child as i64);
             out.i32(e.stage as i32);
+        }
+        Event::RepairStep(e) => {
+            out.i32(e.task as i32);
+            out.i64(e.intervention as i64);
+            out.i32(e.stage as i32);
+            out.i32(e.position as i32);
+            out.i64(e.node as i64);
+            out.json(&serde_json::to_value(&e.prompt).expect("messages"));
+            out.str(&e.raw);
+            out.json(&serde_json::to_value(&e.action).expect("action"));
         }
     }
     out.ts((log_time_ns / 1_000) as i64);

@@ -2,7 +2,9 @@
 //! through the CLI: their interventions are well-formed for the query layer
 //! (cleaner: one executed replacement at the step where an interface-level
 //! error became visible; autotraj and no-reexec: candidates never executed,
-//! `leaf` a failed rollout leaf, `diagnosed_step` on its path), every lake
+//! `leaf` a failed rollout leaf, `diagnosed_step` on its path; autotraj's
+//! one repair call and the rest of its corrected remainder as repair
+//! steps with the chat the coach imagined), every lake
 //! passes `lake check` and `replay verify`, and the lake's bytes do not
 //! depend on `--jobs`.
 
@@ -83,7 +85,7 @@ fn index(evs: &[Event]) -> Index {
 /// failed rollout's leaf, `diagnosed_step` a step of that rollout's stage
 /// on the leaf's path, a correction sits at the parent of that step and a
 /// recovery at its child.
-fn unexecuted_labels_are_well_formed(ix: &Index) {
+fn unexecuted_labels_are_well_formed(ix: &Index, roles_want: &[Role]) {
     assert!(!ix.interventions.is_empty(), "no intervention");
     for iv in &ix.interventions {
         let r = ix.rollouts.iter().find(|r| r.leaf == iv.leaf).expect("the leaf ends a rollout");
@@ -111,7 +113,7 @@ fn unexecuted_labels_are_well_formed(ix: &Index) {
             assert_eq!(c.node, want, "{iv:?}");
         }
         let roles: Vec<Role> = iv.model_calls.iter().map(|c| ix.roles[c]).collect();
-        assert_eq!(roles, vec![Role::CoachDiagnosis, Role::CoachCorrection]);
+        assert_eq!(roles, roles_want);
     }
     assert!(
         ix.nodes.values().all(|n| matches!(n.origin, Origin::Root | Origin::PolicySample)),
@@ -173,7 +175,36 @@ fn cleaner_replaces_the_step_where_an_error_became_visible_and_relaunches() {
 fn autotraj_repairs_each_failed_expert_trajectory_once_without_executing() {
     let evs = collect_both("autotraj", &["--collector", "autotraj", "--policy", "noisy-oracle:large"]);
     let ix = index(&evs);
-    unexecuted_labels_are_well_formed(&ix);
+    // One call per repair, one candidate: the remainder's first action.
+    unexecuted_labels_are_well_formed(&ix, &[Role::CoachRepair]);
+    for iv in &ix.interventions {
+        assert_eq!(iv.candidates.len(), 1, "{iv:?}");
+        assert_eq!(iv.candidates[0].kind, CandidateKind::Correction);
+    }
+    // The rest of the remainder: positions 1, 2, ... at the correction's
+    // node, each prompt the one before plus the previous repaired turn and
+    // its imagined feedback, starting with the correction's own turn.
+    let mut steps: BTreeMap<u64, Vec<magma_schemas::events::RepairStep>> = BTreeMap::new();
+    for e in &evs {
+        if let Event::RepairStep(r) = e {
+            steps.entry(r.intervention).or_default().push(r.clone());
+        }
+    }
+    assert!(!steps.is_empty(), "no repair went past its first action");
+    for iv in &ix.interventions {
+        let Some(rs) = steps.get(&iv.intervention) else { continue };
+        let c = &iv.candidates[0];
+        for (i, r) in rs.iter().enumerate() {
+            assert_eq!(r.position as usize, i + 1);
+            assert_eq!((r.node, r.stage, r.task), (c.node, iv.stage, iv.task));
+            let first = &r.prompt[0];
+            assert_eq!(first.role, "assistant");
+            assert_eq!(first, &magma_schemas::chat::action_message(&c.action, "", &first.tool_calls.first().map_or(String::new(), |t| t.id.clone())), "{r:?}");
+            if i > 0 {
+                assert!(r.prompt.starts_with(&rs[i - 1].prompt) && r.prompt.len() > rs[i - 1].prompt.len());
+            }
+        }
+    }
     // One rollout per stage reached, stopping at the first failure, which
     // gets exactly one repair.
     let failed: BTreeSet<u64> = ix.rollouts.iter().filter(|r| !r.success).map(|r| r.leaf).collect();
@@ -188,7 +219,7 @@ fn autotraj_repairs_each_failed_expert_trajectory_once_without_executing() {
 fn no_reexec_keeps_the_coach_proposals_as_labels() {
     let evs = collect_both("noreexec", &["--collector", "no-reexec", "--branching", "2"]);
     let ix = index(&evs);
-    unexecuted_labels_are_well_formed(&ix);
+    unexecuted_labels_are_well_formed(&ix, &[Role::CoachDiagnosis, Role::CoachCorrection]);
     let cfg = evs.iter().find_map(|e| match e {
         Event::RunStarted(r) => Some(r.clone()),
         _ => None,

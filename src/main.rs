@@ -74,13 +74,14 @@ enum Command {
         lake: PathBuf,
         #[arg(long)]
         run: String,
-        /// The collector: rollout, magma-gen, best-of-n (10 retries per subgoal), expert (B=1
-        /// rollouts; B>1 trees without a coach), no-coach, cleaner (immediate replacement at the
-        /// first visible error, then relaunch, 10 attempts), autotraj (one post-hoc repair of each
-        /// failed rollout, not executed), no-reexec (magma-gen with proposals kept as labels).
+        /// The collector: rollout, magma-gen, best-of-n (up to 10 retries per subgoal), expert (B=1
+        /// rollouts; B>1 trees without a coach), no-coach (best-of-n with the small policy: the
+        /// paper's No-Coaching ablation), cleaner (immediate replacement at the first visible error,
+        /// then relaunch, 10 attempts), autotraj (one post-hoc, one-call repair of each failed
+        /// rollout, never executed), no-reexec (magma-gen with proposals kept as labels).
         #[arg(long, required_unless_present = "extend")]
         collector: Option<String>,
-        /// B: policy samples per expanded state (magma-gen, no-coach, no-reexec; expert when > 1).
+        /// B: policy samples at every expanded state (magma-gen, no-reexec; expert when > 1).
         /// Default 1; with --extend, the run's.
         #[arg(long)]
         branching: Option<u32>,
@@ -96,7 +97,8 @@ enum Command {
         tasks: Option<u32>,
         #[arg(long, default_value_t = 0)]
         seed: u64,
-        /// noisy-oracle:small, noisy-oracle:large or openai:<base-url>#<model>.
+        /// noisy-oracle:small, noisy-oracle:large, noisy-oracle:PATH (a profile file, as
+        /// `magma calibrate` writes) or openai:<base-url>#<model>.
         #[arg(long, default_value = "noisy-oracle:small")]
         policy: String,
         /// Worker threads; never changes the lake's bytes.
@@ -151,6 +153,35 @@ enum Command {
         /// Print the report as JSON.
         #[arg(long)]
         json: bool,
+    },
+    /// Fit the noisy-oracle stand-ins' profiles: to the paper's baseline rows
+    /// (data/calibration/paper.toml, the default), or to a run logged in a lake.
+    Calibrate {
+        /// A targets file (default: the embedded data/calibration/paper.toml).
+        #[arg(long, value_name = "FILE", conflicts_with = "lake")]
+        targets: Option<PathBuf>,
+        /// Fit only these profiles of the targets file (default: all of them).
+        #[arg(long = "profile", value_name = "NAME", conflicts_with = "lake")]
+        profiles: Vec<String>,
+        /// Where the fitted profiles go: a directory (one NAME.toml per profile; default: the paths
+        /// the targets file names) or, with --lake, a file.
+        #[arg(long, value_name = "PATH")]
+        out: Option<PathBuf>,
+        /// Fit a profile to what a run of this lake logged (its failure classes, their
+        /// persistence across retries and siblings, attempt lengths) instead.
+        #[arg(long, value_name = "DIR", requires = "run")]
+        lake: Option<PathBuf>,
+        /// The run to fit (with --lake).
+        #[arg(long, requires = "lake")]
+        run: Option<String>,
+        /// The fitted profile's name (with --lake; default: the run's name).
+        #[arg(long, requires = "lake")]
+        name: Option<String>,
+    },
+    /// Run one of the paper's tables with the stand-ins and print it beside the paper's.
+    Reproduce {
+        #[command(subcommand)]
+        command: ReproduceCommand,
     },
     /// Lake maintenance.
     Lake {
@@ -213,6 +244,29 @@ enum Command {
         /// Tasks per scenario in the world check (step 1).
         #[arg(long, default_value_t = 4)]
         tasks: u64,
+    },
+}
+
+#[derive(Subcommand)]
+enum ReproduceCommand {
+    /// Table 2 (collection resources and data yield) on data/plans/paper-180.toml: MAGMA-GEN,
+    /// Best-of-N, CLEANER, AutoTraj, Expert, No-Re-Execution and No-Coaching over several
+    /// seeds, mean ± std beside the paper's numbers, fitted cells marked.
+    Table2 {
+        /// Seeds 1..=N.
+        #[arg(long, default_value_t = 4, conflicts_with = "seed")]
+        seeds: u64,
+        /// These seeds instead (repeatable).
+        #[arg(long, value_name = "S")]
+        seed: Vec<u64>,
+        /// The lake the runs go to (kept; runs already there are reused).
+        #[arg(long, value_name = "DIR", default_value = "magma-table2-lake")]
+        lake: PathBuf,
+        #[arg(long, default_value_t = 2)]
+        jobs: usize,
+        /// Print JSON instead of Markdown.
+        #[arg(long)]
+        json: bool,
     },
 }
 
@@ -438,6 +492,25 @@ fn run(cli: Cli) -> Result<()> {
                 r.transitions,
                 t0.elapsed().as_secs_f64()
             );
+            Ok(())
+        }
+        Command::Calibrate { targets, profiles, out, lake, run, name } => match (lake, run) {
+            (Some(lake), Some(run)) => calibrate_run(&lake, &run, name, out),
+            _ => calibrate_paper(targets.as_deref(), &profiles, out.as_deref()),
+        },
+        Command::Reproduce { command: ReproduceCommand::Table2 { seeds, seed, lake, jobs, json } } => {
+            let seeds: Vec<u64> = if seed.is_empty() { (1..=seeds).collect() } else { seed };
+            // One line per run collected (a run already in the lake counts at once).
+            let r = magma_query::reproduce::reproduce(&lake, &seeds, jobs, &|run, d, t| {
+                if d == t {
+                    eprintln!("table2: {run}: {t} tasks");
+                }
+            })?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r.json())?);
+            } else {
+                print!("{}", r.markdown());
+            }
             Ok(())
         }
         Command::Eval { policy, suite, lake, run, limit, jobs, concurrency, json } => {
@@ -765,6 +838,68 @@ fn demo(lake_dir: &Path, out: &Path, tasks: u64) -> Result<()> {
 /// (tasks done / total, elapsed, rate, estimated time left), at most every
 /// `PROGRESS_REDRAW_MS`; otherwise a plain line every `PROGRESS_LINE_S`
 /// seconds, so short runs print nothing and logs of long ones stay short.
+/// `magma calibrate` against a targets file: fits each profile, prints the
+/// targets beside what the fit achieves, writes the profile files.
+fn calibrate_paper(targets: Option<&Path>, only: &[String], out: Option<&Path>) -> Result<()> {
+    use magma_ingest::calibrate::{PAPER_TARGETS, Targets, fit, fitted_header};
+    use magma_ingest::policy::Profile;
+    let (file, t) = match targets {
+        Some(p) => {
+            let text = std::fs::read_to_string(p).with_context(|| format!("reading targets {}", p.display()))?;
+            let file = p.display().to_string();
+            let t = Targets::parse(&file, &text)?;
+            (file, t)
+        }
+        None => (PAPER_TARGETS.0.to_string(), Targets::paper()),
+    };
+    for name in only {
+        if !t.profiles.contains_key(name) {
+            bail!("{file} has no profile {name:?} (it has: {})", t.profiles.keys().cloned().collect::<Vec<_>>().join(", "));
+        }
+    }
+    // The large profile first: the small one's targets do not depend on it,
+    // but a reader expects the table's order.
+    let mut names: Vec<&String> = t.profiles.keys().filter(|n| only.is_empty() || only.contains(n)).collect();
+    names.sort_by_key(|n| (n.as_str() != "large", n.to_string()));
+    for name in names {
+        let p = &t.profiles[name];
+        let start = Profile::load(&p.profile).or_else(|_| Profile::load(name))?;
+        let t0 = Instant::now();
+        eprintln!("calibrate: {name}: fitting {} to {} targets", p.fit.join(", "), p.targets.len());
+        let f = fit(&t, p, &start, &|n, l| {
+            if n % 10 == 0 {
+                eprintln!("calibrate: {name}: {n} evaluations, loss {l:.3}");
+            }
+        })?;
+        let path = match out {
+            Some(dir) => dir.join(format!("{name}.toml")),
+            None => PathBuf::from(&p.profile),
+        };
+        let header = fitted_header(name, &file, p, &f);
+        std::fs::write(&path, f.profile.to_toml(&header)).with_context(|| format!("writing {}", path.display()))?;
+        println!("{name} -> {} ({:.1} s)", path.display(), t0.elapsed().as_secs_f64());
+        for line in header.lines().skip(4) {
+            println!("  {line}");
+        }
+        for param in &p.fit {
+            println!("  {param:<24} {:.4} (was {:.4})", f.profile.get(param), start.get(param));
+        }
+    }
+    Ok(())
+}
+
+/// `magma calibrate --lake`: a profile fitted to what a run logged.
+fn calibrate_run(lake: &Path, run: &str, name: Option<String>, out: Option<PathBuf>) -> Result<()> {
+    let lake = Lake::open(lake)?;
+    let name = name.unwrap_or_else(|| run.to_string());
+    let est = magma_ingest::calibrate::estimate(&lake, run, &name)?;
+    let path = out.unwrap_or_else(|| PathBuf::from(format!("{name}.toml")));
+    std::fs::write(&path, est.profile.to_toml(&est.header())).with_context(|| format!("writing {}", path.display()))?;
+    print!("{}", est.summary());
+    println!("profile -> {}", path.display());
+    Ok(())
+}
+
 struct Progress {
     run: String,
     tty: bool,

@@ -222,20 +222,27 @@ fn ratio(a: f64, b: f64) -> f64 {
 }
 
 fn score(tasks: &[&TaskTally], kind: SuiteKind) -> Scores {
-    let mut s = Scores { tasks: tasks.len() as u32, ..Scores::default() };
+    score_episodes(tasks.iter().map(|t| (t.stages, &t.rollouts)), kind)
+}
+
+/// The scores of tasks given as (stages, the policy rollouts' success by
+/// stage): the one definition of CSR, CGC and the recovery rate.
+pub fn score_episodes<'a>(tasks: impl Iterator<Item = (u32, &'a BTreeMap<u32, bool>)>, kind: SuiteKind) -> Scores {
+    let mut s = Scores::default();
     let mut cgc_sum = 0.0;
-    for t in tasks {
+    for (stages, rollouts) in tasks {
+        s.tasks += 1;
         match kind {
             SuiteKind::Episodes => {
-                let completed = (0..t.stages).take_while(|j| t.rollouts.get(j) == Some(&true)).count() as u32;
-                if completed == t.stages && t.stages > 0 {
+                let completed = (0..stages).take_while(|j| rollouts.get(j) == Some(&true)).count() as u32;
+                if completed == stages && stages > 0 {
                     s.tasks_succeeded += 1;
                 }
-                cgc_sum += ratio(completed as f64, t.stages as f64);
+                cgc_sum += ratio(completed as f64, stages as f64);
             }
             SuiteKind::Recovery => {
-                s.items += t.rollouts.len() as u32;
-                s.items_succeeded += t.rollouts.values().filter(|ok| **ok).count() as u32;
+                s.items += rollouts.len() as u32;
+                s.items_succeeded += rollouts.values().filter(|ok| **ok).count() as u32;
             }
         }
     }

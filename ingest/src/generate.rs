@@ -14,19 +14,19 @@ use magma_schemas::events::{EVENTS_VERSION, Event, RunStarted};
 use rayon::prelude::*;
 use serde_json::{Value, json};
 
-use crate::baselines::{BEST_OF_N, collect_best_of_n, collect_expert, collect_no_coach};
+use crate::baselines::{BEST_OF_N, collect_best_of_n, collect_expert};
 use crate::batch::{BatchWriter, EventSink, VecSink};
-use crate::coach::{COACHES, OracleCoach, is_coach, parse_coach};
+use crate::coach::{COACHES, Coach, OracleCoach, is_coach, parse_coach};
 use crate::collect::{TaskRun, collect_rollout};
 use crate::concurrent::{CONCURRENCY_MAX, Gate, map_ordered};
 use crate::error::{Error, Result};
 use crate::lake::Lake;
 use crate::magma_gen::{BRANCHING_MAX, collect_magma_gen, collect_no_reexec, limits_json};
 use crate::plan::{Plan, PlannedTask};
-use crate::policy::parse_policy;
+use crate::policy::{Policy, parse_policy};
 use crate::record::Recorder;
 use crate::repair::{CLEANER_ATTEMPTS, collect_autotraj, collect_cleaner};
-use crate::simuser::parse_simuser;
+use crate::simuser::{SimUser, parse_simuser};
 
 /// Tasks per batch by default: the most a killed run can lose per worker.
 /// Each batch writes one MCAP file and one Parquet file per table, so a
@@ -92,6 +92,13 @@ impl GenConfig {
         if self.coach == "oracle" {
             v["coach_params"] = OracleCoach::default().params();
         }
+        // A stand-in's profile is data that can change (a recalibration, a
+        // user's file): the run records every parameter it was collected with.
+        if let Some(profile) = self.policy.strip_prefix("noisy-oracle:")
+            && let Ok(p) = crate::policy::Profile::load(profile)
+        {
+            v["policy_profile"] = serde_json::to_value(&p).expect("a profile serializes");
+        }
         // Recorded only when not the default, so earlier run.json files stay
         // resumable byte for byte.
         if self.simuser != "template" {
@@ -104,7 +111,7 @@ impl GenConfig {
         if self.uses_tree() {
             v["limits"] = limits_json();
         }
-        if self.collector == "best-of-n" {
+        if matches!(self.collector.as_str(), "best-of-n" | "no-coach") {
             v["best_of_n"] = json!(BEST_OF_N);
         }
         if self.collector == "cleaner" {
@@ -116,7 +123,7 @@ impl GenConfig {
     /// Whether the collector runs the magma-gen expansion control.
     pub fn uses_tree(&self) -> bool {
         match self.collector.as_str() {
-            "magma-gen" | "no-coach" | "no-reexec" => true,
+            "magma-gen" | "no-reexec" => true,
             "expert" => self.branching > 1,
             _ => false,
         }
@@ -187,6 +194,12 @@ impl GenConfig {
                     .into(),
             ));
         }
+        if self.collector == "no-coach" && self.branching != 1 {
+            return Err(Error::Usage(
+                "the no-coach ablation is best-of-n with the small policy: it takes no --branching (it retries instead)"
+                    .into(),
+            ));
+        }
         Ok(())
     }
 }
@@ -220,9 +233,7 @@ pub fn run_collection(
     if jobs == 0 || jobs > JOBS_MAX {
         return Err(Error::Usage(format!("--jobs must be 1..={JOBS_MAX}")));
     }
-    let policy = parse_policy(&cfg.policy)?;
-    let coach = parse_coach(&cfg.coach)?;
-    let simuser = parse_simuser(&cfg.simuser)?;
+    let Models { policy, coach, simuser } = Models::parse(cfg)?;
     let config = cfg.to_json();
     let mut report = GenReport::default();
     if lake.has_run(&cfg.run) {
@@ -287,6 +298,7 @@ pub fn run_collection(
         .num_threads(workers)
         .build()
         .map_err(|e| Error::Usage(format!("cannot start {jobs} workers: {e}")))?;
+    let models = Models { policy, coach, simuser };
     let counts: Vec<(u64, u64)> = pool.install(|| {
         pending
             .par_iter()
@@ -295,42 +307,9 @@ pub fn run_collection(
                     BatchWriter::begin(lake, &cfg.run, &batch_name(*b), chunk.iter().map(|t| t.index).collect())?;
                 let (mut n, mut iv) = (0, 0);
                 let run_task = |t: &PlannedTask, sink: &mut dyn EventSink| -> Result<(u64, u64)> {
-                    let (mut n, mut iv) = (0, 0);
-                    let spec = Arc::new(t.spec(cfg.seed, cfg.injection, data)?);
-                    let mut rec = Recorder::new(&cfg.run, t.index, sink);
-                    let mut tr = TaskRun::new(&mut rec, spec, cfg.seed, policy.as_ref());
-                    tr.simuser = simuser.as_deref();
-                    match cfg.collector.as_str() {
-                        "magma-gen" => {
-                            iv += collect_magma_gen(&mut tr, t, cfg.branching, coach.as_deref())?.interventions;
-                        }
-                        "best-of-n" => {
-                            collect_best_of_n(&mut tr, t)?;
-                        }
-                        "expert" => {
-                            iv += collect_expert(&mut tr, t, cfg.branching)?.interventions;
-                        }
-                        "no-coach" => {
-                            iv += collect_no_coach(&mut tr, t, cfg.branching)?.interventions;
-                        }
-                        "no-reexec" => {
-                            let coach = coach.as_deref().expect("validated: no-reexec has a coach");
-                            iv += collect_no_reexec(&mut tr, t, cfg.branching, coach)?.interventions;
-                        }
-                        "cleaner" => {
-                            let coach = coach.as_deref().expect("validated: cleaner has a coach");
-                            iv += collect_cleaner(&mut tr, t, coach)?.replacements;
-                        }
-                        "autotraj" => {
-                            let coach = coach.as_deref().expect("validated: autotraj has a coach");
-                            iv += collect_autotraj(&mut tr, t, coach)?.repairs;
-                        }
-                        "recovery" => crate::eval::collect_recovery(&mut tr, t)?,
-                        _ => collect_rollout(&mut tr, t)?,
-                    }
-                    n += tr.stats.transitions;
+                    let c = collect_task(cfg, &models, t, data, sink)?;
                     progress(done.fetch_add(1, Ordering::Relaxed) + 1, total);
-                    Ok((n, iv))
+                    Ok((c.transitions, c.interventions))
                 };
                 if per_batch <= 1 {
                     for t in chunk.iter() {
@@ -360,6 +339,71 @@ pub fn run_collection(
     report.transitions = counts.iter().map(|c| c.0).sum();
     report.interventions = counts.iter().map(|c| c.1).sum();
     Ok(report)
+}
+
+/// The models a collection uses, parsed once from its specs.
+pub struct Models {
+    pub policy: Box<dyn Policy>,
+    pub coach: Option<Box<dyn Coach>>,
+    pub simuser: Option<Box<dyn SimUser>>,
+}
+
+impl Models {
+    /// The policy, coach and SimUser `cfg` names.
+    pub fn parse(cfg: &GenConfig) -> Result<Models> {
+        Ok(Models {
+            policy: parse_policy(&cfg.policy)?,
+            coach: parse_coach(&cfg.coach)?,
+            simuser: parse_simuser(&cfg.simuser)?,
+        })
+    }
+}
+
+/// What the collection of one task did.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct TaskCounts {
+    pub transitions: u64,
+    /// Coach consultations, replacements or repairs.
+    pub interventions: u64,
+}
+
+/// Runs `cfg`'s collector (validated: `GenConfig::effective`) on task `t`
+/// into `sink`: the one dispatch every collection shares (`magma gen` into
+/// the lake, `magma calibrate` into its tallies).
+pub fn collect_task(
+    cfg: &GenConfig,
+    models: &Models,
+    t: &PlannedTask,
+    data: &Data,
+    sink: &mut dyn EventSink,
+) -> Result<TaskCounts> {
+    let spec = Arc::new(t.spec(cfg.seed, cfg.injection, data)?);
+    let mut rec = Recorder::new(&cfg.run, t.index, sink);
+    let mut tr = TaskRun::new(&mut rec, spec, cfg.seed, models.policy.as_ref());
+    tr.simuser = models.simuser.as_deref();
+    let coach = models.coach.as_deref();
+    let needs_coach = || coach.ok_or_else(|| Error::Usage(format!("the {} collector needs a coach", cfg.collector)));
+    let interventions = match cfg.collector.as_str() {
+        "magma-gen" => collect_magma_gen(&mut tr, t, cfg.branching, coach)?.interventions,
+        "best-of-n" | "no-coach" => {
+            collect_best_of_n(&mut tr, t)?;
+            0
+        }
+        "expert" => collect_expert(&mut tr, t, cfg.branching)?.interventions,
+        "no-reexec" => collect_no_reexec(&mut tr, t, cfg.branching, needs_coach()?)?.interventions,
+        "cleaner" => collect_cleaner(&mut tr, t, needs_coach()?)?.replacements,
+        "autotraj" => collect_autotraj(&mut tr, t, needs_coach()?)?.repairs,
+        "recovery" => {
+            crate::eval::collect_recovery(&mut tr, t)?;
+            0
+        }
+        "rollout" => {
+            collect_rollout(&mut tr, t)?;
+            0
+        }
+        other => return Err(Error::Usage(format!("unknown collector {other:?}"))),
+    };
+    Ok(TaskCounts { transitions: tr.stats.transitions, interventions })
 }
 
 /// Tasks of a run that committed batches cover, for reports.

@@ -5,6 +5,7 @@
 
 pub mod baselines;
 pub mod batch;
+pub mod calibrate;
 pub mod check;
 pub mod coach;
 pub mod collect;

@@ -23,6 +23,98 @@ fn json_rows((schema, batches): (SchemaRef, Vec<RecordBatch>)) -> Result<Vec<Map
     Ok(v.into_iter().filter_map(|r| if let Value::Object(m) = r { Some(m) } else { None }).collect())
 }
 
+/// What the views say of one run: the numbers behind a column of Table 2.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct RunStats {
+    pub run: String,
+    pub collector: String,
+    pub policy: String,
+    pub coach: String,
+    pub seed: i64,
+    pub tasks: i64,
+    pub stages_planned: i64,
+    pub stages_reached: i64,
+    pub stages_completed: i64,
+    /// `None` when the run plans no stage.
+    pub coverage: Option<f64>,
+    /// Model calls by (role, model).
+    pub calls: BTreeMap<(String, String), i64>,
+    pub transitions: i64,
+    pub positives: i64,
+    /// Coach candidates proposed and validated: [corrections, recoveries].
+    pub proposed: [i64; 2],
+    pub validated: [i64; 2],
+}
+
+impl RunStats {
+    /// Calls of models the predicate picks.
+    pub fn calls_where(&self, pick: impl Fn(&str, &str) -> bool) -> i64 {
+        self.calls.iter().filter(|((role, model), _)| pick(role, model)).map(|(_, n)| n).sum()
+    }
+
+    /// Transitions per positive example (`None` without positives).
+    pub fn transitions_per_positive(&self) -> Option<f64> {
+        (self.positives > 0).then(|| self.transitions as f64 / self.positives as f64)
+    }
+}
+
+/// The views' numbers for `runs` (every run of the lake when empty), in
+/// the order given.
+pub fn run_stats(session: &LakeSession, runs: &[String]) -> Result<Vec<RunStats>> {
+    let all = session.lake().runs()?;
+    for r in runs {
+        session.lake().require_run(r)?;
+    }
+    let chosen: Vec<String> = if runs.is_empty() { all } else { runs.to_vec() };
+    if chosen.is_empty() {
+        return Err(Error::Usage(format!("{} has no runs", session.lake().root().display())));
+    }
+    let list = chosen.iter().map(|r| sql_literal(r)).collect::<Vec<_>>().join(", ");
+    let filter = format!("WHERE run IN ({list})");
+    let col = |run: &str| chosen.iter().position(|r| r == run);
+    let mut out: Vec<RunStats> = chosen.iter().map(|r| RunStats { run: r.clone(), ..RunStats::default() }).collect();
+    // The three views at once (they read the same files).
+    let mut results = session
+        .query_all(&[
+            format!("SELECT * FROM stage_coverage {filter}"),
+            format!("SELECT * FROM budget {filter}"),
+            format!("SELECT * FROM proposals {filter}"),
+        ])
+        .into_iter();
+    let mut next = || json_rows(results.next().expect("three results")?);
+    let (coverage_rows, budget_rows, proposal_rows) = (next()?, next()?, next()?);
+    for r in coverage_rows {
+        let Some(i) = col(&text(r.get("run"))) else { continue };
+        let s = &mut out[i];
+        s.collector = text(r.get("collector"));
+        s.policy = text(r.get("policy"));
+        s.coach = text(r.get("coach"));
+        s.seed = int(r.get("seed"));
+        s.tasks = int(r.get("tasks"));
+        s.stages_planned = int(r.get("stages_planned"));
+        s.stages_reached = int(r.get("stages_reached"));
+        s.stages_completed = int(r.get("stages_completed"));
+        s.coverage = r.get("coverage").and_then(Value::as_f64);
+    }
+    for r in budget_rows {
+        let Some(i) = col(&text(r.get("run"))) else { continue };
+        let value = int(r.get("value"));
+        match text(r.get("resource")).as_str() {
+            "model_calls" => *out[i].calls.entry((text(r.get("role")), text(r.get("model")))).or_default() += value,
+            "transitions" => out[i].transitions = value,
+            "positive_examples" => out[i].positives = value,
+            _ => {}
+        }
+    }
+    for r in proposal_rows {
+        let Some(i) = col(&text(r.get("run"))) else { continue };
+        let k = usize::from(text(r.get("kind")) == "recovery");
+        out[i].proposed[k] = int(r.get("proposed"));
+        out[i].validated[k] = int(r.get("validated"));
+    }
+    Ok(out)
+}
+
 /// One column of the table.
 #[derive(Clone, Debug, PartialEq)]
 pub struct RunColumn {
@@ -48,97 +140,50 @@ fn text(v: Option<&Value>) -> String {
 
 /// Computes the table for `runs` (all runs of the lake when empty).
 pub fn table2(session: &LakeSession, runs: &[String]) -> Result<Table2> {
-    let all = session.lake().runs()?;
-    for r in runs {
-        session.lake().require_run(r)?;
-    }
-    let chosen: Vec<String> = if runs.is_empty() { all } else { runs.to_vec() };
-    if chosen.is_empty() {
-        return Err(Error::Usage(format!("{} has no runs", session.lake().root().display())));
-    }
-    let list = chosen.iter().map(|r| sql_literal(r)).collect::<Vec<_>>().join(", ");
-    let filter = format!("WHERE run IN ({list})");
-    let col = |run: &str| chosen.iter().position(|r| r == run);
-    let n = chosen.len();
-
-    let mut columns: Vec<RunColumn> =
-        chosen.iter().map(|r| RunColumn { run: r.clone(), collector: String::new(), policy: String::new() }).collect();
-    let mut coverage = vec![String::from("-"); n];
-    let mut reached = vec![String::from("-"); n];
-    let mut completed = vec![String::from("-"); n];
-    // The three views at once (they read the same files).
-    let mut results = session
-        .query_all(&[
-            format!("SELECT * FROM stage_coverage {filter}"),
-            format!("SELECT * FROM budget {filter}"),
-            format!("SELECT * FROM proposals {filter}"),
-        ])
-        .into_iter();
-    let mut next = || json_rows(results.next().expect("three results")?);
-    let (coverage_rows, budget_rows, proposal_rows) = (next()?, next()?, next()?);
-    for r in coverage_rows {
-        let Some(i) = col(&text(r.get("run"))) else { continue };
-        columns[i].collector = text(r.get("collector"));
-        columns[i].policy = text(r.get("policy"));
-        let planned = int(r.get("stages_planned"));
-        let got = int(r.get("stages_reached"));
-        coverage[i] = match r.get("coverage").and_then(Value::as_f64) {
-            Some(c) => format!("{:.2}%", 100.0 * c),
-            None => "-".into(),
-        };
-        reached[i] = format!("{got} / {planned}");
-        completed[i] = format!("{} / {planned}", int(r.get("stages_completed")));
-    }
-
+    let stats = run_stats(session, runs)?;
+    let n = stats.len();
+    let columns: Vec<RunColumn> = stats
+        .iter()
+        .map(|s| RunColumn { run: s.run.clone(), collector: s.collector.clone(), policy: s.policy.clone() })
+        .collect();
     // Model calls per (role, model), in a fixed role order.
     let mut calls: BTreeMap<(usize, String, String), Vec<i64>> = BTreeMap::new();
-    let mut transitions = vec![0i64; n];
-    let mut positives = vec![0i64; n];
-    for r in budget_rows {
-        let Some(i) = col(&text(r.get("run"))) else { continue };
-        let value = int(r.get("value"));
-        match text(r.get("resource")).as_str() {
-            "model_calls" => {
-                let role = text(r.get("role"));
-                let order = ROLE_ORDER.iter().position(|x| *x == role).unwrap_or(ROLE_ORDER.len());
-                calls.entry((order, role, text(r.get("model")))).or_insert_with(|| vec![0; n])[i] += value;
-            }
-            "transitions" => transitions[i] = value,
-            "positive_examples" => positives[i] = value,
-            _ => {}
+    for (i, s) in stats.iter().enumerate() {
+        for ((role, model), v) in &s.calls {
+            let order = ROLE_ORDER.iter().position(|x| x == role).unwrap_or(ROLE_ORDER.len());
+            calls.entry((order, role.clone(), model.clone())).or_insert_with(|| vec![0; n])[i] += v;
         }
     }
-    let mut proposed = vec![[0i64; 2]; n];
-    let mut validated = vec![[0i64; 2]; n];
-    for r in proposal_rows {
-        let Some(i) = col(&text(r.get("run"))) else { continue };
-        let k = usize::from(text(r.get("kind")) == "recovery");
-        proposed[i][k] = int(r.get("proposed"));
-        validated[i][k] = int(r.get("validated"));
-    }
-
     let mut out: Vec<(String, Vec<String>)> = Vec::new();
     for ((_, role, model), v) in calls {
         out.push((format!("{role} calls ({model})"), v.iter().map(i64::to_string).collect()));
     }
-    out.push(("simulator transitions".into(), transitions.iter().map(i64::to_string).collect()));
-    out.push(("stage coverage".into(), coverage));
-    out.push(("stages reached".into(), reached));
-    out.push(("stages completed".into(), completed));
-    out.push(("positive examples".into(), positives.iter().map(i64::to_string).collect()));
-    let share = |i: usize, ks: &[usize]| {
-        let p: i64 = ks.iter().map(|&k| proposed[i][k]).sum();
-        let v: i64 = ks.iter().map(|&k| validated[i][k]).sum();
+    let cells = |f: &dyn Fn(&RunStats) -> String| stats.iter().map(f).collect::<Vec<_>>();
+    out.push(("simulator transitions".into(), cells(&|s| s.transitions.to_string())));
+    out.push((
+        "stage coverage".into(),
+        cells(&|s| s.coverage.map_or_else(|| "-".into(), |c| format!("{:.2}%", 100.0 * c))),
+    ));
+    out.push(("stages reached".into(), cells(&|s| format!("{} / {}", s.stages_reached, s.stages_planned))));
+    out.push(("stages completed".into(), cells(&|s| format!("{} / {}", s.stages_completed, s.stages_planned))));
+    out.push(("positive examples".into(), cells(&|s| s.positives.to_string())));
+    out.push((
+        "transitions per positive".into(),
+        cells(&|s| s.transitions_per_positive().map_or_else(|| "-".into(), |x| format!("{x:.2}"))),
+    ));
+    let share = |s: &RunStats, ks: &[usize]| {
+        let p: i64 = ks.iter().map(|&k| s.proposed[k]).sum();
+        let v: i64 = ks.iter().map(|&k| s.validated[k]).sum();
         if p == 0 { "-".to_string() } else { format!("{v} / {p} ({:.1}%)", 100.0 * v as f64 / p as f64) }
     };
-    out.push(("coach proposals validated".into(), (0..n).map(|i| share(i, &[0, 1])).collect()));
-    out.push(("  corrections".into(), (0..n).map(|i| share(i, &[0])).collect()));
-    out.push(("  recoveries".into(), (0..n).map(|i| share(i, &[1])).collect()));
+    out.push(("coach proposals validated".into(), cells(&|s| share(s, &[0, 1]))));
+    out.push(("  corrections".into(), cells(&|s| share(s, &[0]))));
+    out.push(("  recoveries".into(), cells(&|s| share(s, &[1]))));
     Ok(Table2 { runs: columns, rows: out })
 }
 
 /// Roles in the order the table lists them.
-const ROLE_ORDER: &[&str] = &["policy", "expert", "coach_diagnosis", "coach_correction", "simuser"];
+const ROLE_ORDER: &[&str] = &["policy", "expert", "coach_diagnosis", "coach_correction", "coach_repair", "simuser"];
 
 impl Table2 {
     /// The table as aligned text: a header of runs (with collector and

@@ -86,7 +86,9 @@ pub fn sort_key(kind: EventKind) -> Option<&'static str> {
         EventKind::ModelCall => Some("call"),
         EventKind::Intervention => Some("intervention"),
         EventKind::Rollout => Some("rollout"),
-        EventKind::RunStarted | EventKind::StageStarted | EventKind::RolloutEdge => None,
+        // Repair steps are emitted in (intervention, position) order, which
+        // no single id column orders strictly.
+        EventKind::RunStarted | EventKind::StageStarted | EventKind::RolloutEdge | EventKind::RepairStep => None,
     }
 }
 

@@ -123,6 +123,11 @@ pub trait Coach: Send + Sync {
     ) -> (Vec<Proposal>, Option<Exchange>) {
         (self.propose(stage, diagnosis, seed), None)
     }
+    /// A served model's endpoint health (`health`): a campaign stops when
+    /// it is down.
+    fn health(&self) -> Option<&crate::health::Health> {
+        None
+    }
 }
 
 /// The privileged, configurably fallible oracle coach.

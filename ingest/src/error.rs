@@ -16,6 +16,10 @@ pub enum Error {
     Io { path: PathBuf, err: std::io::Error },
     #[error(transparent)]
     Data(#[from] magma_replay::DataError),
+    /// A served model's endpoint is down (`health`): the server's problem,
+    /// not the data's.
+    #[error("{0}")]
+    ModelServer(String),
 }
 
 pub type Result<T> = std::result::Result<T, Error>;

@@ -212,6 +212,8 @@ pub fn extend(lake: &Lake, run: &str, from: &[u64], branching: Option<u32>) -> R
         out.nodes += tr.nodes() - before;
         out.transitions += tr.stats.transitions;
     }
+    // An endpoint that went down during the extension: nothing is committed.
+    crate::health::Watch::new([policy.health(), coach.as_deref().and_then(|c| c.health())]).check()?;
     w.commit()?;
     Ok(out)
 }

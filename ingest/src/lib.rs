@@ -13,6 +13,7 @@ pub mod error;
 pub mod eval;
 pub mod extend;
 pub mod generate;
+pub mod health;
 pub mod lake;
 pub mod lake_replay;
 pub mod magma_gen;

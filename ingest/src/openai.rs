@@ -13,7 +13,10 @@
 //! any other status is final. A call that still has no usable answer, or an
 //! answer that does not parse, is logged whole and becomes a format failure
 //! of the policy (a fallback diagnosis or a skipped proposal for the coach,
-//! the template instruction for SimUser); it never stops the run. Every
+//! the template instruction for SimUser). A dead endpoint is not data: each
+//! client's `Health` counts endpoint failures in a row (`health`), and at
+//! `failures_max` the endpoint is down, its later calls are not sent and the
+//! campaign stops. Every
 //! call's `Exchange` (the request body, every attempt, the final raw body,
 //! wall-clock latency, token counts) goes into its model-call event. The API
 //! key goes into the `Authorization` header only, never into an exchange.
@@ -29,6 +32,7 @@ use serde_json::{Value, json};
 
 use crate::coach::{Coach, Diagnosis, FailedStage, Proposal, StageStep};
 use crate::error::{Error, Result};
+use crate::health::Health;
 use crate::policy::{Policy, PolicyRequest, Sample};
 use crate::prompts::Prompts;
 use crate::simuser::{Realized, SimUser, SimUserRequest};
@@ -43,6 +47,10 @@ pub const RETRIES_ENV: &str = "MAGMA_OPENAI_RETRIES";
 pub const BACKOFF_ENV: &str = "MAGMA_OPENAI_BACKOFF_MS";
 pub const TEMPERATURE_ENV: &str = "MAGMA_OPENAI_TEMPERATURE";
 pub const MAX_TOKENS_ENV: &str = "MAGMA_OPENAI_MAX_TOKENS";
+/// Endpoint failures in a row (transport errors, timeouts, 429 or 5xx
+/// after every retry, 401/403/404) after which the campaign stops; `0`: no
+/// bound, every failure is data.
+pub const FAILURES_ENV: &str = "MAGMA_OPENAI_FAILURES_MAX";
 /// `0`: send no `tools` and render the history as plain text (tool calls as
 /// `<tool_call>` text, tool feedback as user turns), for servers without
 /// tool calling; the system prompt lists the tools either way.
@@ -109,6 +117,10 @@ pub struct Settings {
     pub max_tokens: u32,
     /// Whether policy requests carry `tools` (the chat-completions tool API).
     pub tools: bool,
+    /// Endpoint failures in a row that declare the endpoint down (0: never).
+    /// Not in `run.json`: it shapes no committed data, so a run may be
+    /// resumed with another bound.
+    pub failures_max: u32,
 }
 
 impl Default for Settings {
@@ -120,6 +132,7 @@ impl Default for Settings {
             temperature: TEMPERATURE_DEFAULT,
             max_tokens: MAX_TOKENS_DEFAULT,
             tools: true,
+            failures_max: crate::health::FAILURES_MAX_DEFAULT,
         }
     }
 }
@@ -155,6 +168,7 @@ impl Settings {
                 Ok("0") => false,
                 Ok(v) => return Err(Error::Usage(format!("{TOOLS_ENV}={v:?}: expected 0 or 1"))),
             },
+            failures_max: env_num(FAILURES_ENV)?.unwrap_or(d.failures_max),
         })
     }
 
@@ -208,6 +222,7 @@ pub struct Client {
     pub settings: Settings,
     agent: ureq::Agent,
     key: Option<String>,
+    health: Health,
 }
 
 impl Client {
@@ -223,18 +238,39 @@ impl Client {
             .http_status_as_error(false)
             .build()
             .into();
-        Client { endpoint, settings, agent, key }
+        let health = Health::new(&endpoint.name(), settings.failures_max);
+        Client { endpoint, settings, agent, key, health }
+    }
+
+    /// Whether the endpoint is up (endpoint failures in a row).
+    pub fn health(&self) -> &Health {
+        &self.health
     }
 
     /// POSTs `body` to `/chat/completions` with retries; never fails: the
-    /// outcome is in the exchange and the result.
+    /// outcome is in the exchange and the result. Once the endpoint is down
+    /// nothing is sent and the result says so.
     pub fn chat(&self, body: Value) -> (Exchange, std::result::Result<Message, String>) {
         let url = self.endpoint.url();
+        if let Some(why) = self.health.down() {
+            let e = format!("not sent: {why}");
+            let ex = Exchange {
+                request: json!({ "url": url, "body": body, "attempts": [] }),
+                response: String::new(),
+                parse_error: Some(e.clone()),
+                latency_ms: 0.0,
+                prompt_tokens: None,
+                completion_tokens: None,
+            };
+            return (ex, Err(e));
+        }
         let text = serde_json::to_string(&body).expect("request serializes");
         let t0 = Instant::now();
         let mut attempts = Vec::new();
         let mut last_body = String::new();
         let mut outcome: std::result::Result<String, String> = Err("no attempt".into());
+        // Whether the last attempt failed at the endpoint (`health`).
+        let mut endpoint_failed = false;
         for attempt in 0..=self.settings.retries {
             let ta = Instant::now();
             let mut req = self.agent.post(&url).header("Content-Type", "application/json");
@@ -269,6 +305,11 @@ impl Client {
                 Err(e) => a["error"] = json!(e),
             }
             attempts.push(a);
+            endpoint_failed = match (status, &got) {
+                (_, Err(_)) => true,
+                (Some(s), Ok(_)) => endpoint_failure(s),
+                (None, Ok(_)) => false,
+            };
             outcome = match (status, got) {
                 (Some(s), Ok(b)) if (200..300).contains(&s) => Ok(b),
                 (Some(s), Ok(b)) => Err(format!("http status {s}: {}", first_line(&b))),
@@ -297,6 +338,10 @@ impl Client {
             Err(e) => Err(format!("{e} (after {tries} attempt(s))")),
             Ok(b) => parse_completion(&b, &mut ex),
         };
+        self.health.record(match (&result, endpoint_failed) {
+            (Err(e), true) => Some(e.as_str()),
+            _ => None,
+        });
         if let Err(e) = &result {
             ex.parse_error = Some(e.clone());
         }
@@ -314,6 +359,14 @@ impl Client {
             "seed": seed & 0x7fff_ffff,
         })
     }
+}
+
+/// A final status that says the endpoint, not the request, is the
+/// problem: overloaded or failing (429, 5xx, after every retry), or the
+/// wrong key, URL or model (401, 403, 404). Any other status (400 for a
+/// context that is too long, 422, ...) is an answer about this request.
+pub fn endpoint_failure(status: u16) -> bool {
+    matches!(status, 401 | 403 | 404 | 429) || status >= 500
 }
 
 fn first_line(s: &str) -> String {
@@ -454,6 +507,10 @@ impl Policy for OpenAiPolicy {
         self.client.endpoint.name()
     }
 
+    fn health(&self) -> Option<&Health> {
+        Some(self.client.health())
+    }
+
     /// The `n` samples are `n` requests sent at once (each with its own
     /// seed), returned in sample order.
     fn sample(&self, req: &PolicyRequest<'_>, n: usize, seed: u64) -> Vec<Sample> {
@@ -577,6 +634,10 @@ impl OpenAiCoach {
 impl Coach for OpenAiCoach {
     fn model(&self) -> String {
         self.client.endpoint.name()
+    }
+
+    fn health(&self) -> Option<&Health> {
+        Some(self.client.health())
     }
 
     fn diagnose(&self, stage: &FailedStage<'_>, seed: u64) -> Diagnosis {
@@ -711,6 +772,10 @@ impl OpenAiSimUser {
 impl SimUser for OpenAiSimUser {
     fn model(&self) -> String {
         self.client.endpoint.name()
+    }
+
+    fn health(&self) -> Option<&Health> {
+        Some(self.client.health())
     }
 
     fn realize(&self, req: &SimUserRequest<'_>, seed: u64) -> Realized {

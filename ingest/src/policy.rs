@@ -89,6 +89,11 @@ pub trait Policy: Send + Sync {
     fn model(&self) -> String;
     /// `n` samples for one state; `seed` fixes them.
     fn sample(&self, req: &PolicyRequest<'_>, n: usize, seed: u64) -> Vec<Sample>;
+    /// A served model's endpoint health (`health`): a campaign stops when
+    /// it is down.
+    fn health(&self) -> Option<&crate::health::Health> {
+        None
+    }
 }
 
 /// Error probabilities of a noisy-oracle profile.

@@ -37,6 +37,11 @@ pub trait SimUser: Send + Sync {
     /// The model name logged with every call.
     fn model(&self) -> String;
     fn realize(&self, req: &SimUserRequest<'_>, seed: u64) -> Realized;
+    /// A served model's endpoint health (`health`): a campaign stops when
+    /// it is down.
+    fn health(&self) -> Option<&crate::health::Health> {
+        None
+    }
 }
 
 /// Parses a `--simuser` value; `template` is the built-in one (no model).

@@ -605,3 +605,184 @@ fn a_served_run_exports_the_chat_its_policy_was_sent() {
     }
     assert!(checked >= 5, "{checked} of {} rows have a prompt call", rows.len());
 }
+
+/// A port on loopback with nothing listening: every connection is refused.
+fn dead_port() -> u16 {
+    let l = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    l.local_addr().unwrap().port()
+}
+
+#[test]
+fn endpoint_failures_in_a_row_take_the_endpoint_down_and_later_calls_are_not_sent() {
+    // `check(replies, bound, sent, down)`: the stub's replies in turn (each
+    // call has no retry), the calls made, and whether the endpoint is down.
+    fn check(replies: Vec<Reply>, bound: u32, sent: usize, down: bool) {
+        let script = replies.clone();
+        let stub = Stub::start(move |i, _| script.get(i).cloned().unwrap_or(Reply::Text("ok".into())));
+        let ep = Endpoint::parse(&format!("openai:{}#m", stub.base_url())).unwrap();
+        let c = Client::with_key(ep, Settings { failures_max: bound, ..settings(0) }, None);
+        for _ in 0..replies.len() {
+            let _ = c.chat(json!({}));
+        }
+        assert_eq!(stub.received().len(), sent, "{replies:?}");
+        assert_eq!(c.health().down().is_some(), down, "{replies:?}");
+        if down {
+            // Once down, nothing more is sent.
+            let (ex, r) = c.chat(json!({}));
+            let e = r.unwrap_err();
+            assert!(e.starts_with("not sent: model endpoint") && e.contains("calls in a row"), "{e}");
+            assert_eq!(ex.request["attempts"], json!([]));
+            assert_eq!(stub.received().len(), sent);
+        }
+    }
+    let s = |code: u16| Reply::Status(code, "x".into());
+    let garbage = Reply::Raw("<html>".into());
+    // 5xx, 429, 401/403/404 count; answers, even unusable ones, reset.
+    check(vec![s(500), s(503), s(502), s(500), s(500)], 3, 3, true);
+    check(vec![s(404), s(401), s(403)], 3, 3, true);
+    check(vec![s(500), s(500), garbage.clone(), s(500), s(500), s(400), s(500)], 3, 7, false);
+    check(vec![s(429), s(500), s(422), s(500), s(500), Reply::Text("fine".into())], 3, 6, false);
+    check(vec![s(400), s(400), s(400), garbage.clone(), garbage], 1, 5, false);
+    // A timeout is a transport failure; the bound 0 turns the stop off.
+    check(vec![Reply::Delay(Duration::from_millis(1500), Box::new(Reply::Text("late".into()))); 2], 2, 2, true);
+    check(vec![s(500); 6], 0, 6, false);
+}
+
+/// A deterministic policy answer keyed by the request's content: a tool
+/// call, or "Done." every third turn.
+fn by_content(body: &Value) -> Reply {
+    let turns = body["messages"].as_array().map_or(0, Vec::len) as u64;
+    let (name, arguments) = first_tool_call(body);
+    if turns.is_multiple_of(3) {
+        Reply::Text("Done.".into())
+    } else {
+        Reply::ToolCall { content: String::new(), name, arguments }
+    }
+}
+
+#[test]
+fn a_server_that_dies_stops_the_run_and_resume_finishes_it_as_if_uninterrupted() {
+    // A bound above the calls a failing stage makes (its step limit), so a
+    // task can end inside an outage before the bound is reached.
+    let env = [("MAGMA_OPENAI_FAILURES_MAX", "12")];
+    let args = |l: &str, spec: &str| -> Vec<String> {
+        let a = ["gen", "--lake", l, "--run", "d", "--collector", "rollout", "--tasks", "24", "--batch-tasks", "4"];
+        let mut a: Vec<String> = a.iter().map(|s| s.to_string()).collect();
+        a.extend(["--policy".to_string(), spec.to_string()]);
+        a
+    };
+    // The reference: the same campaign against a server that never fails.
+    let reference = Stub::start(|_, body| by_content(body));
+    let a = scratch("died-ref");
+    let a_args = args(a.to_str().unwrap(), &format!("openai:{}#stub-model", reference.base_url()));
+    let r = magma_env(&a_args.iter().map(String::as_str).collect::<Vec<_>>(), &env);
+    assert_eq!(r.code, 0, "{r:?}");
+    // A server that answers the calls of tasks 0 to 6, then only 503s: the
+    // outage begins with the last task of batch 1 (tasks 4 to 7), which
+    // fails its stage within fewer calls than the bound, so the batch ends
+    // in failures that are not yet an outage. It is held back from its
+    // commit, then dropped when batch 2 reaches the bound.
+    let requests = run_events(&a, "d")
+        .iter()
+        .filter(|e| matches!(e, Event::ModelCall(m) if m.task < 7))
+        .count();
+    let up = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(true));
+    let answered = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0));
+    let (u, n) = (up.clone(), answered.clone());
+    let stub = Stub::start(move |_, body| {
+        use std::sync::atomic::Ordering::SeqCst;
+        if !u.load(SeqCst) {
+            return Reply::Status(503, "the server is restarting".into());
+        }
+        if n.fetch_add(1, SeqCst) + 1 == requests {
+            u.store(false, SeqCst);
+        }
+        by_content(body)
+    });
+    let b = scratch("died");
+    let l = b.to_str().unwrap();
+    let b_args = args(l, &format!("openai:{}#stub-model", stub.base_url()));
+    let b_args: Vec<&str> = b_args.iter().map(String::as_str).collect();
+    let r = magma_env(&b_args, &env);
+    magma_tests::assert_one_line_error(&r, "failed 12 calls in a row (last: http status 503: the server is restarting");
+    assert!(r.stderr.contains("batches committed, the rest runs with --resume"), "{}", r.stderr);
+    let committed = std::fs::read_dir(b.join("runs/d/commits")).unwrap().count();
+    assert_eq!(committed, 2, "the run batch and batch 0");
+    assert!(r.stderr.contains("1 of 6 batches committed"), "{}", r.stderr);
+    let r = magma(&["lake", "check", "--lake", l]);
+    assert_eq!(r.code, 0, "{r:?}");
+    // Still down: the resume stops the same way and loses nothing.
+    let r = magma_env(&[&b_args[..], &["--resume"]].concat(), &env);
+    magma_tests::assert_one_line_error(&r, "failed 12 calls in a row");
+    assert_eq!(std::fs::read_dir(b.join("runs/d/commits")).unwrap().count(), committed);
+    // Back up: the resume finishes the run, and it is the run that never
+    // failed; none of the calls that began the outage was committed.
+    up.store(true, std::sync::atomic::Ordering::SeqCst);
+    let r = magma_env(&[&b_args[..], &["--resume"]].concat(), &env);
+    assert_eq!(r.code, 0, "{r:?}");
+    let same = |lake: &Path, url: &str| -> Vec<String> {
+        structure(&run_events(lake, "d")).iter().map(|e| e.to_string().replace(url, "STUB")).collect()
+    };
+    let (got, want) = (same(&b, &stub.base_url()), same(&a, &reference.base_url()));
+    assert_eq!(got.len(), want.len());
+    if let Some(i) = (0..got.len()).find(|&i| got[i] != want[i]) {
+        panic!("event {i} differs:\n{}\n{}", &got[i][..got[i].len().min(600)], &want[i][..want[i].len().min(600)]);
+    }
+    for (cmd, needle) in [("check", "ok:"), ("verify", "every state hash matches")] {
+        let r = match cmd {
+            "check" => magma(&["lake", "check", "--lake", l]),
+            _ => magma(&["replay", "verify", "--lake", l, "--run", "d"]),
+        };
+        assert!(r.code == 0 && r.stdout.contains(needle), "{r:?}");
+    }
+}
+
+#[test]
+fn garbage_answers_are_data_even_with_a_bound_of_one() {
+    // A 400 for a context that is too long, a body that is not JSON, text
+    // that is not an action: every call a format failure, the run complete.
+    let stub = Stub::start(|i, _| match i % 3 {
+        0 => Reply::Status(400, "{\"error\": \"context length exceeded\"}".into()),
+        1 => Reply::Raw("<html>not json".into()),
+        _ => Reply::Text("<tool_call>{\"name\": ".into()),
+    });
+    let lake = scratch("garbage");
+    let l = lake.to_str().unwrap();
+    let spec = format!("openai:{}#stub-model", stub.base_url());
+    let args = ["gen", "--lake", l, "--run", "g", "--collector", "rollout", "--tasks", "9", "--policy", &spec];
+    let r = magma_env(&args, &[("MAGMA_OPENAI_FAILURES_MAX", "1")]);
+    assert_eq!(r.code, 0, "{r:?}");
+    let events = run_events(&lake, "g");
+    let calls = policy_calls(&events);
+    assert!(calls.len() >= 9);
+    assert!(calls.iter().all(|c| c.parse_error.is_some()), "every answer is unusable");
+    let formats = events
+        .iter()
+        .filter(|e| matches!(e, Event::Transition(t) if t.failure_class == Some(FailureClass::FormatFailure)))
+        .count();
+    assert_eq!(formats, calls.len(), "each a logged format failure");
+}
+
+#[test]
+fn a_dead_policy_coach_or_simuser_endpoint_is_a_one_line_error() {
+    let env = [("MAGMA_OPENAI_FAILURES_MAX", "2")];
+    let dead = format!("openai:http://127.0.0.1:{}/v1#m", dead_port());
+    let wrong_model = Stub::start(|_, _| Reply::Status(404, "{\"error\": \"model `m` does not exist\"}".into()));
+    let not_found = format!("openai:{}#m", wrong_model.base_url());
+    let lake = scratch("dead");
+    let l = lake.to_str().unwrap();
+    for (run, collector, flag, spec, needle) in [
+        ("p", "rollout", "--policy", dead.as_str(), "Connection refused"),
+        ("c", "magma-gen", "--coach", dead.as_str(), "Connection refused"),
+        ("s", "rollout", "--simuser", dead.as_str(), "Connection refused"),
+        ("w", "rollout", "--policy", not_found.as_str(), "http status 404"),
+    ] {
+        let args = ["gen", "--lake", l, "--run", run, "--collector", collector, "--tasks", "8", flag, spec];
+        let r = magma_env(&args, &env);
+        magma_tests::assert_one_line_error(&r, &format!("model endpoint {spec} failed 2 calls in a row"));
+        assert!(r.stderr.contains(needle), "{}", r.stderr);
+        assert!(r.stderr.contains("0 of 1 batches committed"), "{}", r.stderr);
+    }
+    let r = magma(&["lake", "check", "--lake", l]);
+    assert_eq!(r.code, 0, "{r:?}");
+}

@@ -3,10 +3,17 @@
 //! one rayon worker, writes its own files and commits on its own. The content
 //! of a batch depends only on its tasks, so the lake is byte-identical
 //! whatever `--jobs` is, and a resumed run equals an uninterrupted one.
+//!
+//! Everything that can be checked is checked before the run exists (flags,
+//! the plan, the first task of every block, model specs), so a bad request
+//! never uses up a run name. Tasks are built batch by batch from the plan,
+//! so memory does not grow with the plan's length. A served model whose
+//! endpoint is down stops the campaign (`health`): batches committed so far
+//! are kept, the ones cut short are not committed and `--resume` runs them.
 
 use std::collections::BTreeMap;
-use std::sync::Arc;
 use std::sync::atomic::{AtomicU32, Ordering};
+use std::sync::{Arc, Mutex};
 
 use magma_replay::Data;
 use magma_schemas::FORMAT_VERSION;
@@ -20,6 +27,7 @@ use crate::coach::{COACHES, OracleCoach, is_coach, parse_coach};
 use crate::collect::{TaskRun, collect_rollout};
 use crate::concurrent::{CONCURRENCY_MAX, Gate, map_ordered};
 use crate::error::{Error, Result};
+use crate::health::Watch;
 use crate::lake::Lake;
 use crate::magma_gen::{BRANCHING_MAX, collect_magma_gen, collect_no_reexec, limits_json};
 use crate::plan::{Plan, PlannedTask};
@@ -135,6 +143,8 @@ impl GenConfig {
 
     /// Checks the flags together; one-line usage errors.
     pub fn validate(&self) -> Result<()> {
+        crate::lake::check_name("run", &self.run)?;
+        self.plan.validate(&format!("plan {:?}", self.plan.name))?;
         if !COLLECTORS.contains(&self.collector.as_str()) {
             return Err(Error::Usage(format!(
                 "unknown collector {:?} (this build has: {})",
@@ -223,6 +233,8 @@ pub fn run_collection(
     let policy = parse_policy(&cfg.policy)?;
     let coach = parse_coach(&cfg.coach)?;
     let simuser = parse_simuser(&cfg.simuser)?;
+    let data = Data::embedded();
+    check_blocks(&cfg.plan, cfg.seed, cfg.injection, data)?;
     let config = cfg.to_json();
     let mut report = GenReport::default();
     if lake.has_run(&cfg.run) {
@@ -236,9 +248,9 @@ pub fn run_collection(
         let stored = lake.read_run_config(&cfg.run)?;
         if stored != config {
             return Err(Error::Usage(format!(
-                "run {:?} was started with other settings; resume it with the same flags (stored: {})",
+                "run {:?} was started with other settings: {}; resume it with the same ones",
                 cfg.run,
-                magma_schemas::canonical_json(&stored)
+                settings_diff(&stored, &config)
             )));
         }
         report.files_swept = lake.sweep(&cfg.run)?.len();
@@ -247,8 +259,8 @@ pub fn run_collection(
         lake.sweep(&cfg.run)?;
     }
     let committed: std::collections::BTreeSet<String> = lake.commits(&cfg.run)?.into_iter().map(|c| c.batch).collect();
-    let tasks = cfg.plan.tasks();
-    report.tasks = tasks.len() as u32;
+    let total = cfg.plan.len();
+    report.tasks = total;
     if !committed.contains("run") {
         let mut w = BatchWriter::begin(lake, &cfg.run, "run", vec![])?;
         w.emit(
@@ -260,22 +272,23 @@ pub fn run_collection(
                 seed: cfg.seed,
                 policy: cfg.policy.clone(),
                 coach: cfg.coach.clone(),
-                tasks: tasks.len() as u32,
+                tasks: total,
                 config: config.clone(),
                 versions: crate::versions(),
             }),
         )?;
         w.commit()?;
     }
-    let batches: Vec<(usize, &[PlannedTask])> = tasks.chunks(cfg.batch_tasks).enumerate().collect();
-    report.batches = batches.len();
-    let pending: Vec<&(usize, &[PlannedTask])> =
-        batches.iter().filter(|(b, _)| !committed.contains(&batch_name(*b))).collect();
-    report.batches_resumed = batches.len() - pending.len();
-    let done = AtomicU32::new((report.batches_resumed * cfg.batch_tasks).min(tasks.len()) as u32);
-    let total = tasks.len() as u32;
+    // Batches are index ranges of the plan; a batch builds its tasks when it
+    // runs, so nothing here grows with the plan.
+    let per = cfg.batch_tasks as u32;
+    let batch_count = total.div_ceil(per) as usize;
+    let range = |b: usize| (b as u32 * per)..((b as u32 + 1) * per).min(total);
+    let is_pending = |b: &usize| !committed.contains(&batch_name(*b));
+    report.batches = batch_count;
+    report.batches_resumed = batch_count - (0..batch_count).filter(is_pending).count();
+    let done = AtomicU32::new((report.batches_resumed * cfg.batch_tasks).min(total as usize) as u32);
     progress(done.load(Ordering::Relaxed), total);
-    let data = Data::embedded();
     // `--concurrency` tasks in flight: enough batch workers, each running up
     // to a batch's tasks on their own threads; the gate bounds the total.
     let per_batch = cfg.concurrency.min(cfg.batch_tasks);
@@ -287,14 +300,36 @@ pub fn run_collection(
         .num_threads(workers)
         .build()
         .map_err(|e| Error::Usage(format!("cannot start {jobs} workers: {e}")))?;
-    let counts: Vec<(u64, u64)> = pool.install(|| {
-        pending
-            .par_iter()
-            .map(|(b, chunk)| {
-                let mut w =
-                    BatchWriter::begin(lake, &cfg.run, &batch_name(*b), chunk.iter().map(|t| t.index).collect())?;
+    // The served endpoints, and the batches held back from their commit
+    // while an endpoint's last calls failed (`health`).
+    let watch = Watch::new([
+        policy.health(),
+        coach.as_deref().and_then(|c| c.health()),
+        simuser.as_deref().and_then(|s| s.health()),
+    ]);
+    let held: Mutex<Vec<BatchWriter>> = Mutex::new(Vec::new());
+    let release = || -> Result<()> {
+        watch.check()?;
+        if watch.settled() {
+            let ready = std::mem::take(&mut *held.lock().unwrap_or_else(|e| e.into_inner()));
+            for w in ready {
+                w.commit()?;
+            }
+        }
+        Ok(())
+    };
+    let outcome: Result<(u64, u64)> = pool.install(|| {
+        (0..batch_count)
+            .into_par_iter()
+            .filter(is_pending)
+            .map(|b| {
+                let chunk = cfg.plan.tasks_in(range(b));
+                let mut w = BatchWriter::begin(lake, &cfg.run, &batch_name(b), chunk.iter().map(|t| t.index).collect())?;
                 let (mut n, mut iv) = (0, 0);
                 let run_task = |t: &PlannedTask, sink: &mut dyn EventSink| -> Result<(u64, u64)> {
+                    // A task that began or ran while an endpoint went down
+                    // is cut short: its batch must not commit.
+                    watch.check()?;
                     let (mut n, mut iv) = (0, 0);
                     let spec = Arc::new(t.spec(cfg.seed, cfg.injection, data)?);
                     let mut rec = Recorder::new(&cfg.run, t.index, sink);
@@ -328,6 +363,7 @@ pub fn run_collection(
                         "recovery" => crate::eval::collect_recovery(&mut tr, t)?,
                         _ => collect_rollout(&mut tr, t)?,
                     }
+                    watch.check()?;
                     n += tr.stats.transitions;
                     progress(done.fetch_add(1, Ordering::Relaxed) + 1, total);
                     Ok((n, iv))
@@ -336,11 +372,12 @@ pub fn run_collection(
                     for t in chunk.iter() {
                         let (dn, div) = gate.with(|| run_task(t, &mut w))?;
                         (n, iv) = (n + dn, iv + div);
+                        release()?;
                     }
                 } else {
                     // Each task into its own buffer, then into the batch in
                     // task order.
-                    let buffered = map_ordered(chunk, per_batch, &gate, |t| {
+                    let buffered = map_ordered(&chunk, per_batch, &gate, |t| {
                         let mut sink = VecSink::default();
                         run_task(t, &mut sink).map(|c| (sink, c))
                     });
@@ -352,14 +389,113 @@ pub fn run_collection(
                         (n, iv) = (n + dn, iv + div);
                     }
                 }
-                w.commit()?;
+                // A batch whose last calls failed waits for the endpoint's
+                // verdict: an answer commits it, a dead endpoint drops it.
+                if watch.settled() {
+                    w.commit()?;
+                } else {
+                    held.lock().unwrap_or_else(|e| e.into_inner()).push(w);
+                }
+                release()?;
                 Ok((n, iv))
             })
-            .collect::<Result<Vec<(u64, u64)>>>()
-    })?;
-    report.transitions = counts.iter().map(|c| c.0).sum();
-    report.interventions = counts.iter().map(|c| c.1).sum();
+            .try_reduce(|| (0, 0), |a, b| Ok((a.0 + b.0, a.1 + b.1)))
+    });
+    if let Err(why) = watch.check() {
+        let kept = lake.commits(&cfg.run).map_or(0, |c| c.iter().filter(|c| c.batch.starts_with("batch-")).count());
+        return Err(Error::ModelServer(format!(
+            "{why}; {kept} of {batch_count} batches committed, the rest runs with --resume once the server answers \
+             (bound: {})",
+            crate::openai::FAILURES_ENV
+        )));
+    }
+    let (n, iv) = outcome?;
+    // The campaign ended inside a run of failures shorter than the bound:
+    // those calls are data.
+    for w in held.into_inner().unwrap_or_else(|e| e.into_inner()) {
+        w.commit()?;
+    }
+    report.transitions = n;
+    report.interventions = iv;
     Ok(report)
+}
+
+/// Builds the first task of every block: a plan whose tasks cannot be
+/// built fails before its run exists.
+fn check_blocks(plan: &Plan, seed: u64, injection: bool, data: &Data) -> Result<()> {
+    let mut first = 0u32;
+    for b in &plan.blocks {
+        if b.tasks > 0 {
+            plan.task(first).spec(seed, injection, data).map_err(|e| {
+                Error::Usage(format!("plan {:?}: block {:?}: {e}", plan.name, b.name))
+            })?;
+        }
+        first += b.tasks;
+    }
+    Ok(())
+}
+
+/// Differences listed by `settings_diff` before "and N more".
+const DIFF_SHOWN_MAX: usize = 4;
+/// Characters of a value shown in a difference.
+const DIFF_VALUE_CHARS: usize = 60;
+
+/// The keys of `run.json` whose values differ, `key: old -> new` with the
+/// flag that sets each, in one line.
+pub fn settings_diff(stored: &Value, now: &Value) -> String {
+    fn walk(path: &str, old: Option<&Value>, new: Option<&Value>, out: &mut Vec<String>) {
+        match (old, new) {
+            (Some(Value::Object(a)), Some(Value::Object(b))) => {
+                let keys = a.keys().chain(b.keys().filter(|k| !a.contains_key(*k)));
+                for k in keys {
+                    let p = if path.is_empty() { k.clone() } else { format!("{path}.{k}") };
+                    walk(&p, a.get(k), b.get(k), out);
+                }
+            }
+            (Some(Value::Array(a)), Some(Value::Array(b))) if a.len() == b.len() => {
+                for (i, (x, y)) in a.iter().zip(b).enumerate() {
+                    walk(&format!("{path}[{i}]"), Some(x), Some(y), out);
+                }
+            }
+            (a, b) if a == b => {}
+            (a, b) => out.push(format!("{path}: {} -> {}{}", shown(a), shown(b), flag(path))),
+        }
+    }
+    fn shown(v: Option<&Value>) -> String {
+        let Some(v) = v else { return "(none)".into() };
+        let t = match v {
+            Value::Array(a) => format!("[{} entries]", a.len()),
+            v => v.to_string(),
+        };
+        match t.char_indices().nth(DIFF_VALUE_CHARS) {
+            Some((i, _)) => format!("{}...", &t[..i]),
+            None => t,
+        }
+    }
+    fn flag(path: &str) -> &'static str {
+        match path.split(['.', '[']).next().unwrap_or("") {
+            "collector" => " (--collector)",
+            "seed" => " (--seed)",
+            "policy" => " (--policy)",
+            "coach" | "coach_params" => " (--coach)",
+            "branching" => " (--branching)",
+            "injection" => " (--no-injection)",
+            "batch_tasks" => " (--batch-tasks)",
+            "plan" => " (--plan or --tasks)",
+            "simuser" => " (--simuser)",
+            "openai" => " (MAGMA_OPENAI_*)",
+            "run" => "",
+            _ => " (this build)",
+        }
+    }
+    let mut out = Vec::new();
+    walk("", Some(stored), Some(now), &mut out);
+    let n = out.len();
+    let mut shown_diffs: Vec<String> = out.into_iter().take(DIFF_SHOWN_MAX).collect();
+    if n > DIFF_SHOWN_MAX {
+        shown_diffs.push(format!("and {} more", n - DIFF_SHOWN_MAX));
+    }
+    if shown_diffs.is_empty() { "(no difference found)".into() } else { shown_diffs.join("; ") }
 }
 
 /// Tasks of a run that committed batches cover, for reports.

@@ -84,7 +84,8 @@ pub fn file_digest(path: &Path) -> Result<(u64, String)> {
     Ok((bytes.len() as u64, blake3::hash(&bytes).to_hex().to_string()))
 }
 
-fn check_name(kind: &str, name: &str) -> Result<()> {
+/// A run or batch name: letters, digits, `-`, `_`, `.`, not starting with `.`.
+pub fn check_name(kind: &str, name: &str) -> Result<()> {
     let ok = !name.is_empty()
         && name.chars().all(|c| c.is_ascii_alphanumeric() || "-_.".contains(c))
         && !name.starts_with('.');

@@ -2,7 +2,9 @@
 //! count, target-step cap), as in the paper's protocol table. A plan and a
 //! run seed fix every task instance: task `i` gets seed
 //! `derive(run_seed, "task", i)`, so every collector run with the same seed
-//! sees the same tasks.
+//! sees the same tasks. A block of scenario `all` cycles over the seven
+//! scenarios (what `--tasks N` runs). Tasks are computed one at a time
+//! (`Plan::task`), so a campaign's memory does not grow with its length.
 
 use magma_replay::rng::derive_seed;
 use magma_replay::{Data, GenOptions, TaskSpec};
@@ -11,8 +13,12 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
 
-/// Bound on tasks per plan.
-pub const PLAN_TASKS_MAX: u32 = 1_000_000;
+/// Bound on tasks per plan: the deterministic clock gives each task a
+/// 1000 s slot of nanoseconds in a `u64` from 2026 on, which holds 16.6M
+/// slots.
+pub const PLAN_TASKS_MAX: u32 = 10_000_000;
+/// The block scenario that cycles over `ScenarioId::ALL`, task by task.
+pub const ALL_SCENARIOS: &str = "all";
 
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -57,14 +63,40 @@ impl Plan {
         Ok(plan)
     }
 
-    fn validate(&self, file: &str) -> Result<()> {
+    /// Checks every block (scenario, variant, preset, caps) and the task
+    /// count; `file` names the plan in the error.
+    pub fn validate(&self, file: &str) -> Result<()> {
         let mut total: u64 = 0;
         for b in &self.blocks {
-            let id = ScenarioId::from_name(&b.scenario).ok_or_else(|| {
-                Error::Usage(format!("{file}: block {:?}: unknown scenario {:?}", b.name, b.scenario))
-            })?;
-            if let Some(p) = b.preset.as_ref().filter(|p| !TaskSpec::preset_names(id).contains(&p.as_str())) {
-                return Err(Error::Usage(format!("{file}: block {:?}: scenario {id} has no preset {p:?}", b.name)));
+            let bad = |m: String| Error::Usage(format!("{file}: block {:?}: {m}", b.name));
+            if b.variant.is_some() && b.preset.is_some() {
+                return Err(bad("a block has a variant or a preset, not both".into()));
+            }
+            if b.scenario == ALL_SCENARIOS {
+                if b.variant.is_some() || b.preset.is_some() {
+                    return Err(bad(format!(
+                        "scenario {ALL_SCENARIOS:?} cycles over every scenario and takes no variant or preset"
+                    )));
+                }
+            } else {
+                let id = ScenarioId::from_name(&b.scenario).ok_or_else(|| {
+                    let all: Vec<&str> = ScenarioId::ALL.iter().map(|s| s.name()).collect();
+                    bad(format!("unknown scenario {:?} (one of: {}, {ALL_SCENARIOS})", b.scenario, all.join(", ")))
+                })?;
+                if let Some(p) = b.preset.as_ref().filter(|p| !TaskSpec::preset_names(id).contains(&p.as_str())) {
+                    let known = TaskSpec::preset_names(id);
+                    return Err(bad(format!(
+                        "scenario {id} has no preset {p:?} (presets: {})",
+                        if known.is_empty() { "none".to_string() } else { known.join(", ") }
+                    )));
+                }
+                let variants = magma_replay::scenario_info(id).variants;
+                if let Some(v) = b.variant.as_ref().filter(|v| !variants.contains(&v.as_str())) {
+                    return Err(bad(format!(
+                        "scenario {id} has no task block {v:?} (blocks: {})",
+                        if variants.is_empty() { "none".to_string() } else { variants.join(", ") }
+                    )));
+                }
             }
             if b.steps_cap == 0 {
                 return Err(Error::Usage(format!("{file}: block {:?}: steps_cap must be positive", b.name)));
@@ -77,40 +109,61 @@ impl Plan {
         Ok(())
     }
 
-    /// `n` tasks cycling over the seven scenarios (the default of `--tasks`).
+    /// `n` tasks cycling over the seven scenarios (the default of `--tasks`):
+    /// one block, whatever `n`.
     pub fn round_robin(n: u32) -> Plan {
-        let blocks = (0..n)
-            .map(|i| {
-                let id = ScenarioId::ALL[i as usize % ScenarioId::ALL.len()];
-                Block {
-                    name: id.name().into(),
-                    scenario: id.name().into(),
-                    tasks: 1,
-                    steps_cap: 20,
-                    variant: None,
-                    preset: None,
-                }
-            })
-            .collect();
-        Plan { name: format!("round-robin-{n}"), blocks }
+        let block = Block {
+            name: "round-robin".into(),
+            scenario: ALL_SCENARIOS.into(),
+            tasks: n,
+            steps_cap: 20,
+            variant: None,
+            preset: None,
+        };
+        Plan { name: format!("round-robin-{n}"), blocks: vec![block] }
     }
 
-    pub fn tasks(&self) -> Vec<PlannedTask> {
-        let mut out = Vec::new();
+    /// How many tasks the plan has.
+    pub fn len(&self) -> u32 {
+        self.blocks.iter().map(|b| b.tasks).fold(0u32, u32::saturating_add)
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Task `index` (below `len`), computed from the blocks alone.
+    pub fn task(&self, index: u32) -> PlannedTask {
+        let mut first = 0u32;
         for b in &self.blocks {
-            let scenario = ScenarioId::from_name(&b.scenario).expect("validated");
-            for _ in 0..b.tasks {
-                out.push(PlannedTask {
-                    index: out.len() as u32,
+            if index - first < b.tasks {
+                let scenario = if b.scenario == ALL_SCENARIOS {
+                    ScenarioId::ALL[((index - first) as usize) % ScenarioId::ALL.len()]
+                } else {
+                    ScenarioId::from_name(&b.scenario).expect("validated")
+                };
+                return PlannedTask {
+                    index,
                     block: b.name.clone(),
                     scenario,
                     variant: b.variant.clone(),
                     preset: b.preset.clone(),
                     steps_cap: b.steps_cap,
-                });
+                };
             }
+            first += b.tasks;
         }
-        out
+        panic!("task {index} is past the plan's {} tasks", self.len())
+    }
+
+    /// Tasks `range` of the plan, in order.
+    pub fn tasks_in(&self, range: std::ops::Range<u32>) -> Vec<PlannedTask> {
+        range.map(|i| self.task(i)).collect()
+    }
+
+    /// Every task; for small plans (a campaign takes them batch by batch).
+    pub fn tasks(&self) -> Vec<PlannedTask> {
+        self.tasks_in(0..self.len())
     }
 }
 

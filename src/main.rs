@@ -15,7 +15,7 @@ use magma_ingest::check::check;
 use magma_ingest::eval::{EvalConfig, Suite, SuiteKind, default_run, run_eval};
 use magma_ingest::generate::{GenConfig, default_coach, run_collection};
 use magma_ingest::lake_replay::{node_state, verify};
-use magma_ingest::plan::Plan;
+use magma_ingest::plan::{PLAN_TASKS_MAX, Plan};
 use magma_ingest::rebuild::rebuild;
 use magma_query::export::{ExportFormat, export_sft};
 use magma_query::format::{Format, render};
@@ -291,13 +291,80 @@ fn no_transparent_huge_pages() {
     }
 }
 
+/// The exit status of a command whose standard output was closed by its
+/// reader: what a shell reports for `cat` killed by SIGPIPE (128 + 13).
+const EXIT_CLOSED_PIPE: u8 = 141;
+
+/// Standard output was closed by its reader (`magma query ... | head -1`).
+#[derive(Debug)]
+struct ClosedPipe;
+
+impl std::fmt::Display for ClosedPipe {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("standard output was closed")
+    }
+}
+
+impl std::error::Error for ClosedPipe {}
+
+/// Writes to standard output. A closed pipe is `ClosedPipe`, which ends the
+/// command quietly with `EXIT_CLOSED_PIPE`, as `cat` and `grep` end: Rust
+/// ignores SIGPIPE, and `println!` would panic. Everything the command
+/// wrote to the lake before is committed already.
+fn write_out(args: std::fmt::Arguments<'_>) -> Result<()> {
+    use std::io::Write;
+    match std::io::stdout().lock().write_fmt(args) {
+        Ok(()) => Ok(()),
+        Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => Err(ClosedPipe.into()),
+        Err(e) => Err(anyhow::Error::new(e).context("writing to standard output")),
+    }
+}
+
+/// Writes to standard error, ignoring failure: progress and the last error
+/// line have nowhere else to go, and a closed stderr must not stop a
+/// campaign.
+fn write_err(args: std::fmt::Arguments<'_>) {
+    use std::io::Write;
+    let _ = std::io::stderr().lock().write_fmt(args);
+}
+
+/// `println!` that returns `ClosedPipe` (with `?`) instead of panicking.
+macro_rules! outln {
+    () => { write_out(format_args!("\n"))? };
+    ($($t:tt)*) => { write_out(format_args!("{}\n", format_args!($($t)*)))? };
+}
+
+/// `print!` that returns `ClosedPipe` (with `?`) instead of panicking.
+macro_rules! out {
+    ($($t:tt)*) => { write_out(format_args!($($t)*))? };
+}
+
+/// `eprintln!` that never panics.
+macro_rules! errln {
+    () => { write_err(format_args!("\n")) };
+    ($($t:tt)*) => { write_err(format_args!("{}\n", format_args!($($t)*))) };
+}
+
+/// `eprint!` that never panics.
+macro_rules! err {
+    ($($t:tt)*) => { write_err(format_args!($($t)*)) };
+}
+
 fn main() -> ExitCode {
     no_transparent_huge_pages();
     let cli = Cli::parse();
-    match run(cli) {
+    let result = run(cli).and_then(|()| {
+        use std::io::Write;
+        match std::io::stdout().flush() {
+            Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => Err(ClosedPipe.into()),
+            r => r.context("writing to standard output"),
+        }
+    });
+    match result {
         Ok(()) => ExitCode::SUCCESS,
+        Err(e) if e.chain().any(|c| c.is::<ClosedPipe>()) => ExitCode::from(EXIT_CLOSED_PIPE),
         Err(e) => {
-            eprintln!("error: {}", one_line(&e));
+            errln!("error: {}", one_line(&e));
             ExitCode::FAILURE
         }
     }
@@ -326,7 +393,7 @@ fn run(cli: Cli) -> Result<()> {
                 })??,
                 None => TaskSpec::generate(id, seed, &GenOptions { steps_cap, variant }, !no_injection, &data)?,
             };
-            println!("{}", serde_json::to_string_pretty(&spec.to_json())?);
+            outln!("{}", serde_json::to_string_pretty(&spec.to_json())?);
             Ok(())
         }
         Command::Demo { lake, out, tasks } => demo(&lake, &out, tasks),
@@ -336,16 +403,16 @@ fn run(cli: Cli) -> Result<()> {
             opts.memory_limit = memory_limit.unwrap_or(opts.memory_limit);
             let session = LakeSession::open(&lake, &opts)?;
             let (schema, batches) = session.query(&sql, allow_write)?;
-            print!("{}", render(&schema, &batches, format)?);
+            out!("{}", render(&schema, &batches, format)?);
             Ok(())
         }
         Command::Export { command: ExportCommand::Sft { lake, run, out, format, shard_rows } } => {
             let format = ExportFormat::parse(&format)?;
             let session = LakeSession::open(&lake, &SessionOptions::default())?;
             let r = export_sft(&session, &run, &out, format, shard_rows)?;
-            println!("exported {} rows of run {run} to {}:", r.rows, out.display());
+            outln!("exported {} rows of run {run} to {}:", r.rows, out.display());
             for f in &r.files {
-                println!("  {}", f.display());
+                outln!("  {}", f.display());
             }
             Ok(())
         }
@@ -353,7 +420,7 @@ fn run(cli: Cli) -> Result<()> {
             let mut opts = SessionOptions::default();
             opts.memory_limit = memory_limit.unwrap_or(opts.memory_limit);
             let session = LakeSession::open(&lake, &opts)?;
-            print!("{}", table2(&session, &runs)?.render());
+            out!("{}", table2(&session, &runs)?.render());
             Ok(())
         }
 
@@ -381,9 +448,9 @@ fn run(cli: Cli) -> Result<()> {
                 let t0 = Instant::now();
                 let r = magma_ingest::extend::extend(&lake, &run, &from_node, branching)?;
                 if r.already {
-                    println!("run {run}: extension {} is already committed; nothing added", r.batch);
+                    outln!("run {run}: extension {} is already committed; nothing added", r.batch);
                 } else {
-                    println!(
+                    outln!(
                         "run {run}: extension {} adds {} nodes, {} transitions, {} branches, {} coach interventions in {:.2} s",
                         r.batch,
                         r.nodes,
@@ -401,6 +468,9 @@ fn run(cli: Cli) -> Result<()> {
                 (Some(p), _) => {
                     let text = std::fs::read_to_string(&p).with_context(|| format!("reading plan {}", p.display()))?;
                     Plan::parse(&p.display().to_string(), &text)?
+                }
+                (None, Some(n)) if n == 0 || n > PLAN_TASKS_MAX => {
+                    bail!("--tasks must be 1..={PLAN_TASKS_MAX}, got {n}")
                 }
                 (None, Some(n)) => Plan::round_robin(n),
                 (None, None) => bail!("give --plan FILE or --tasks N"),
@@ -429,7 +499,7 @@ fn run(cli: Cli) -> Result<()> {
             bar.finish();
             let coached =
                 if r.interventions > 0 { format!(", {} coach interventions", r.interventions) } else { String::new() };
-            println!(
+            outln!(
                 "run {run}: {} tasks in {} batches ({} already committed, {} stale files swept), {} transitions{coached} in {:.2} s",
                 r.tasks,
                 r.batches,
@@ -446,35 +516,35 @@ fn run(cli: Cli) -> Result<()> {
         Command::Lake { command: LakeCommand::Rebuild { lake, run } } => {
             let lake = Lake::open(&lake)?;
             let r = rebuild(&lake, &run)?;
-            println!(
+            outln!(
                 "rebuilt {} Parquet files of run {run} from its MCAP log; {} differed from the originals",
                 r.files,
                 r.changed.len()
             );
             for c in &r.changed {
-                println!("  changed: {c}");
+                outln!("  changed: {c}");
             }
             Ok(())
         }
         Command::Lake { command: LakeCommand::Check { lake } } => {
             let lake = Lake::open(&lake)?;
             let r = check(&lake)?;
-            println!("{} runs, {} batches, {} files", r.runs, r.batches, r.files);
+            outln!("{} runs, {} batches, {} files", r.runs, r.batches, r.files);
             for (t, n) in &r.rows {
-                println!("  {t:<14} {n:>10} rows");
+                outln!("  {t:<14} {n:>10} rows");
             }
             for (p, n) in &r.uncommitted {
-                println!(
+                outln!(
                     "  uncommitted: {p} ({n} events recoverable by a linear scan; `gen --resume` re-runs the batch)"
                 );
             }
             if !r.problems.is_empty() {
                 for p in &r.problems[1..] {
-                    println!("  problem: {p}");
+                    outln!("  problem: {p}");
                 }
                 bail!("{} problem(s); first: {}", r.problems.len(), r.problems[0]);
             }
-            println!("ok: MCAP and Parquet agree on every count");
+            outln!("ok: MCAP and Parquet agree on every count");
             Ok(())
         }
         Command::Replay { command: ReplayCommand::State { lake, run, node, json } } => {
@@ -491,9 +561,9 @@ fn run(cli: Cli) -> Result<()> {
                     "history": s.history,
                     "privileged": s.world.latent(),
                 });
-                println!("{}", serde_json::to_string_pretty(&v)?);
+                outln!("{}", serde_json::to_string_pretty(&v)?);
             } else {
-                println!(
+                outln!(
                     "node {} (task {}, stage {}, depth {}, origin {})",
                     node,
                     s.node.task,
@@ -501,21 +571,21 @@ fn run(cli: Cli) -> Result<()> {
                     s.node.depth,
                     s.node.origin.name()
                 );
-                println!("state hash {} (matches the log)", s.replayed_hash);
-                println!("\nobservation:\n  {}", serde_json::to_string(&s.observation)?);
-                println!("\nhistory the policy saw ({} messages):", s.history.len());
+                outln!("state hash {} (matches the log)", s.replayed_hash);
+                outln!("\nobservation:\n  {}", serde_json::to_string(&s.observation)?);
+                outln!("\nhistory the policy saw ({} messages):", s.history.len());
                 for m in &s.history {
                     let calls: Vec<String> =
                         m.tool_calls.iter().map(|c| format!("{}({})", c.function.name, c.function.arguments)).collect();
                     let first = m.content.lines().next().unwrap_or("");
-                    println!(
+                    outln!(
                         "  [{}] {}{}",
                         m.role,
                         first,
                         if calls.is_empty() { String::new() } else { format!(" -> {}", calls.join(", ")) }
                     );
                 }
-                println!("\nPRIVILEGED (never shown to the policy):\n  {}", serde_json::to_string(&s.world.latent())?);
+                outln!("\nPRIVILEGED (never shown to the policy):\n  {}", serde_json::to_string(&s.world.latent())?);
             }
             Ok(())
         }
@@ -531,7 +601,7 @@ fn run(cli: Cli) -> Result<()> {
             if let Some((node, position)) = v.chat_mismatch {
                 bail!("node {node}: the logged chat differs from the replayed one at position {position}");
             }
-            println!(
+            outln!(
                 "run {run}: {} nodes of {} tasks replayed; every state hash matches the log, and so do all {} chat messages",
                 v.nodes, v.tasks, v.messages
             );
@@ -584,28 +654,28 @@ fn scenarios(json: bool, data: Option<&Path>) -> Result<()> {
                 })
             })
             .collect();
-        println!("{}", serde_json::to_string_pretty(&out)?);
+        outln!("{}", serde_json::to_string_pretty(&out)?);
         return Ok(());
     }
     for i in infos {
-        println!("{} ({}){}", i.title, i.id, if i.physics { "  [rapier3d physics]" } else { "" });
-        println!("  tools:");
+        outln!("{} ({}){}", i.title, i.id, if i.physics { "  [rapier3d physics]" } else { "" });
+        outln!("  tools:");
         for t in &i.tools {
-            println!("    {}", t.signature());
+            outln!("    {}", t.signature());
         }
-        println!("  rule families:");
+        outln!("  rule families:");
         for (n, d) in &i.rule_families {
-            println!("    {n}: {d}");
+            outln!("    {n}: {d}");
         }
         let perts: Vec<&str> = i.perturbations.iter().map(|p| p.name()).collect();
-        println!("  uncertainty: {}", if perts.is_empty() { "none".to_string() } else { perts.join(", ") });
+        outln!("  uncertainty: {}", if perts.is_empty() { "none".to_string() } else { perts.join(", ") });
         if !i.variants.is_empty() {
-            println!("  task blocks: {}", i.variants.join(", "));
+            outln!("  task blocks: {}", i.variants.join(", "));
         }
         if !i.presets.is_empty() {
-            println!("  presets: {}", i.presets.join(", "));
+            outln!("  presets: {}", i.presets.join(", "));
         }
-        println!();
+        outln!();
     }
     Ok(())
 }
@@ -613,9 +683,9 @@ fn scenarios(json: bool, data: Option<&Path>) -> Result<()> {
 fn demo(lake_dir: &Path, out: &Path, tasks: u64) -> Result<()> {
     let plan = Plan::parse("demo.toml", DEMO_PLAN)?;
     let t0 = Instant::now();
-    println!("1. the world: generated tasks of every scenario, played by the privileged expert and replayed\n");
+    outln!("1. the world: generated tasks of every scenario, played by the privileged expert and replayed\n");
     let data = Data::embedded();
-    println!(
+    outln!(
         "{:<18} {:>5} {:>7} {:>9} {:>11} {:>13} {:>8}",
         "scenario", "tasks", "stages", "succeeded", "transitions", "perturbations", "replay"
     );
@@ -650,7 +720,7 @@ fn demo(lake_dir: &Path, out: &Path, tasks: u64) -> Result<()> {
             }
         }
         total_steps += steps;
-        println!(
+        outln!(
             "{:<18} {:>5} {:>7} {:>9} {:>11} {:>13} {:>8}",
             id.name(),
             tasks,
@@ -664,11 +734,11 @@ fn demo(lake_dir: &Path, out: &Path, tasks: u64) -> Result<()> {
             bail!("replay of {id} diverged from the live run");
         }
     }
-    println!("\n{total_steps} transitions in {:.2} s", t0.elapsed().as_secs_f64());
+    outln!("\n{total_steps} transitions in {:.2} s", t0.elapsed().as_secs_f64());
 
-    println!(
+    outln!(
         "\n2. collection: the demo plan ({} tasks over all seven scenarios), three collectors\n",
-        plan.tasks().len()
+        plan.len()
     );
     let lake = Lake::create_or_open(lake_dir)?;
     let jobs = std::thread::available_parallelism().map_or(2, |n| n.get());
@@ -694,7 +764,7 @@ fn demo(lake_dir: &Path, out: &Path, tasks: u64) -> Result<()> {
         cfg.validate()?;
         let t1 = Instant::now();
         let r = run_collection(&lake, &cfg, jobs, true, &|_, _| {})?;
-        println!(
+        outln!(
             "   {run:<15} {collector:<10} {policy:<19} {:>3} tasks {:>6} transitions {:>4} interventions ({:.2} s)",
             r.tasks,
             r.transitions,
@@ -703,12 +773,12 @@ fn demo(lake_dir: &Path, out: &Path, tasks: u64) -> Result<()> {
         );
     }
 
-    println!("\n3. integrity: the lake checked, every node of every run replayed from the log\n");
+    outln!("\n3. integrity: the lake checked, every node of every run replayed from the log\n");
     let c = check(&lake)?;
     if !c.problems.is_empty() {
         bail!("lake check: {}", c.problems[0]);
     }
-    println!("   lake check: {} batches, {} files, MCAP and Parquet agree", c.batches, c.files);
+    outln!("   lake check: {} batches, {} files, MCAP and Parquet agree", c.batches, c.files);
     for (run, ..) in runs {
         let v = verify(&lake, run)?;
         if let Some((node, logged, got)) = v.mismatch {
@@ -719,45 +789,45 @@ fn demo(lake_dir: &Path, out: &Path, tasks: u64) -> Result<()> {
                 "replay verify {run}: node {node}: the logged chat differs from the replayed one at position {position}"
             );
         }
-        println!(
+        outln!(
             "   replay verify {run:<15} {:>6} nodes, every state hash matches the log, and every chat message",
             v.nodes
         );
     }
 
-    println!("\n4. metrics (SQL over the lake): the paper's Table 2 for the three runs\n");
+    outln!("\n4. metrics (SQL over the lake): the paper's Table 2 for the three runs\n");
     let session = LakeSession::open(lake_dir, &SessionOptions::default())?;
     let names: Vec<String> = runs.iter().map(|r| r.0.to_string()).collect();
     for line in table2(&session, &names)?.render().lines() {
-        println!("   {line}");
+        outln!("   {line}");
     }
 
     let run = "demo-magma-gen";
-    println!("\n5. export: the selected (state, action) pairs of {run} as TRL prompt-completion shards\n");
+    outln!("\n5. export: the selected (state, action) pairs of {run} as TRL prompt-completion shards\n");
     let r = export_sft(&session, run, out, ExportFormat::Parquet, magma_query::export::SHARD_ROWS_DEFAULT)?;
     let by_origin = r.counts.iter().fold(std::collections::BTreeMap::<&str, usize>::new(), |mut m, ((_, o, _), n)| {
         *m.entry(o.as_str()).or_default() += n;
         m
     });
     let origins: Vec<String> = by_origin.iter().map(|(o, n)| format!("{n} {o}")).collect();
-    println!("   {} rows ({}) in {}", r.rows, origins.join(", "), out.display());
-    println!("\ndone in {:.1} s\n", t0.elapsed().as_secs_f64());
+    outln!("   {} rows ({}) in {}", r.rows, origins.join(", "), out.display());
+    outln!("\ndone in {:.1} s\n", t0.elapsed().as_secs_f64());
 
     let shown = lake_dir.display();
-    println!("where things are:");
-    println!("   {shown}/runs/RUN/log/*.mcap        the events, one channel per kind (open in Foxglove)");
-    println!("   {shown}/tables/TABLE/run=RUN/      the Parquet tables (DataFusion, DuckDB, Polars, pyarrow, Spark)");
-    println!("   {}/data/train-*.parquet   the SFT shards, with a dataset card in README.md", out.display());
-    println!("\nnext:");
-    println!(
+    outln!("where things are:");
+    outln!("   {shown}/runs/RUN/log/*.mcap        the events, one channel per kind (open in Foxglove)");
+    outln!("   {shown}/tables/TABLE/run=RUN/      the Parquet tables (DataFusion, DuckDB, Polars, pyarrow, Spark)");
+    outln!("   {}/data/train-*.parquet   the SFT shards, with a dataset card in README.md", out.display());
+    outln!("\nnext:");
+    outln!(
         "   magma query --lake {shown} \"SELECT origin, COUNT(*) FROM selected WHERE run = '{run}' GROUP BY origin\""
     );
-    println!("   magma query --lake {shown} \"SELECT * FROM proposals\"");
-    println!("   magma replay state --lake {shown} --run {run} --node 4294967299");
-    println!(
+    outln!("   magma query --lake {shown} \"SELECT * FROM proposals\"");
+    outln!("   magma replay state --lake {shown} --run {run} --node 4294967299");
+    outln!(
         "   magma gen --lake {shown} --run mine --collector magma-gen --plan data/plans/paper-180.toml --jobs {jobs}"
     );
-    println!("   magma metrics --lake {shown}");
+    outln!("   magma metrics --lake {shown}");
     Ok(())
 }
 
@@ -807,15 +877,15 @@ impl Progress {
             let filled =
                 if total == 0 { PROGRESS_BAR_WIDTH } else { done as usize * PROGRESS_BAR_WIDTH / total as usize };
             let bar: String = (0..PROGRESS_BAR_WIDTH).map(|i| if i < filled { '#' } else { '-' }).collect();
-            eprint!("\r{} [{bar}] {done}/{total} tasks, {}, {rate:.2} tasks/s{eta}\x1b[K", self.run, hms(secs));
+            err!("\r{} [{bar}] {done}/{total} tasks, {}, {rate:.2} tasks/s{eta}\x1b[K", self.run, hms(secs));
         } else {
-            eprintln!("{}: {done}/{total} tasks, {}, {rate:.2} tasks/s{eta}", self.run, hms(secs));
+            errln!("{}: {done}/{total} tasks, {}, {rate:.2} tasks/s{eta}", self.run, hms(secs));
         }
     }
 
     fn finish(&self) {
         if self.tty {
-            eprintln!();
+            errln!();
         }
     }
 }
@@ -847,49 +917,52 @@ fn eval(
     let tty = std::io::stderr().is_terminal();
     let progress = |done: u32, total: u32| {
         if tty {
-            eprint!("\r{run}: {done}/{total} tasks");
+            err!("\r{run}: {done}/{total} tasks");
         }
     };
     let t0 = Instant::now();
     let cfg = EvalConfig { suite, policy, run: run.clone(), limit, jobs, concurrency };
     let r = run_eval(&lake, &cfg, &progress)?;
     if tty {
-        eprintln!();
+        errln!();
     }
     if json {
-        println!("{}", serde_json::to_string_pretty(&r)?);
+        outln!("{}", serde_json::to_string_pretty(&r)?);
         return Ok(());
     }
     let pct = |x: f64| format!("{:.2}%", 100.0 * x);
-    println!(
+    outln!(
         "suite {} ({} tasks), policy {}, run {run} in {}",
         r.suite,
         r.overall.tasks,
         r.policy,
         lake.root().display()
     );
-    let row = |name: &str, s: &magma_ingest::eval::Scores| match r.kind {
-        SuiteKind::Episodes => {
-            println!("  {name:<18} {:>5} tasks  CSR {:>7}  CGC {:>7}", s.tasks, pct(s.csr), pct(s.cgc))
+    let row = |name: &str, s: &magma_ingest::eval::Scores| -> Result<()> {
+        match r.kind {
+            SuiteKind::Episodes => {
+                outln!("  {name:<18} {:>5} tasks  CSR {:>7}  CGC {:>7}", s.tasks, pct(s.csr), pct(s.cgc))
+            }
+            SuiteKind::Recovery => outln!(
+                "  {name:<18} {:>5} tasks  recovery {:>7} ({} of {} perturbed subgoals)",
+                s.tasks,
+                pct(s.recovery),
+                s.items_succeeded,
+                s.items
+            ),
         }
-        SuiteKind::Recovery => println!(
-            "  {name:<18} {:>5} tasks  recovery {:>7} ({} of {} perturbed subgoals)",
-            s.tasks,
-            pct(s.recovery),
-            s.items_succeeded,
-            s.items
-        ),
+        Ok(())
     };
-    row("all", &r.overall);
+    row("all", &r.overall)?;
     for (k, s) in &r.by_scenario {
-        row(k, s);
+        row(k, s)?;
     }
     if r.failed_calls > 0 {
-        println!(
+        outln!(
             "  {} of {} model calls had no usable answer (format failures in the log)",
             r.failed_calls, r.model_calls
         );
     }
-    println!("  scores in {}; {:.2} s", lake.run_dir(&run).join("eval.json").display(), t0.elapsed().as_secs_f64());
+    outln!("  scores in {}; {:.2} s", lake.run_dir(&run).join("eval.json").display(), t0.elapsed().as_secs_f64());
     Ok(())
 }

@@ -101,3 +101,21 @@ fn recorded_stack_versions_match_the_lock_file() {
         assert!(lock.contains(&entry), "Cargo.lock does not pin {name} {version}; update magma_ingest::STACK");
     }
 }
+
+/// The binary prints through `outln!`/`out!` (a closed pipe ends the
+/// command with 141) and `errln!`/`err!` (never fail), not `println!` and
+/// friends, which panic when their stream is closed.
+#[test]
+fn the_binary_never_panics_on_a_closed_stream() {
+    let text = std::fs::read_to_string(workspace_root().join("src/main.rs")).unwrap();
+    for (i, line) in text.lines().enumerate() {
+        let code = line.split("//").next().unwrap_or("");
+        for banned in ["println!", "print!(", "eprintln!", "eprint!(", "dbg!("] {
+            let hit = code.match_indices(banned).any(|(at, _)| {
+                // `eprint!(` contains `print!(`: only whole names count.
+                !code[..at].ends_with(|c: char| c.is_alphanumeric() || c == '_')
+            });
+            assert!(!hit, "src/main.rs:{}: {banned} panics on a closed stream; use outln!/errln!", i + 1);
+        }
+    }
+}

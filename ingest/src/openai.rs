@@ -375,9 +375,10 @@ fn first_line(s: &str) -> String {
 }
 
 /// Reads `choices[0].message` and `usage` from a 2xx body.
-fn parse_completion(body: &str, ex: &mut Exchange) -> std::result::Result<Message, String> {
+pub fn parse_completion(body: &str, ex: &mut Exchange) -> std::result::Result<Message, String> {
     let v: Value = serde_json::from_str(body).map_err(|e| format!("response is not JSON: {e}"))?;
-    let usage = |k: &str| v.pointer(&format!("/usage/{k}")).and_then(Value::as_u64).map(|n| n as u32);
+    // A count past u32 is not a count (it was truncated before: 2^32 became 0).
+    let usage = |k: &str| v.pointer(&format!("/usage/{k}")).and_then(Value::as_u64).and_then(|n| u32::try_from(n).ok());
     ex.prompt_tokens = usage("prompt_tokens");
     ex.completion_tokens = usage("completion_tokens");
     let m = v.pointer("/choices/0/message").ok_or("response has no choices[0].message")?;
@@ -438,10 +439,16 @@ pub fn sample_of(ex: Exchange, result: std::result::Result<Message, String>) -> 
                 [c] => match tool_call_from_json(c) {
                     Ok(call) => {
                         let action = Action::Turn { text, call: Some(call) };
-                        // The text form a tokenizer sees for the same turn.
+                        // The text form a tokenizer sees for the same turn. A
+                        // turn whose text or arguments hold the tags themselves
+                        // has no faithful text form: a format failure (this was
+                        // a debug assertion, which the fuzzer tripped).
                         let raw = render_raw(&action);
-                        debug_assert_eq!(parse_raw(&raw).as_ref(), Ok(&action));
-                        Sample { raw, action, parse_error: None, ..Sample::from_raw(String::new()) }
+                        if parse_raw(&raw).as_ref() == Ok(&action) {
+                            Sample { raw, action, parse_error: None, ..Sample::from_raw(String::new()) }
+                        } else {
+                            malformed(&m, "tool call: its <tool_call> text form is ambiguous".into())
+                        }
                     }
                     Err(e) => malformed(&m, format!("tool call: {e}")),
                 },
@@ -586,6 +593,52 @@ fn history_text(messages: &[ChatMessage]) -> String {
     if lines.is_empty() { "(nothing)".into() } else { lines.join("\n") }
 }
 
+/// The coach's diagnosis answer for a subgoal of `steps` steps: the step
+/// (`0..steps`) and the text.
+pub fn parse_diagnosis(answer: &str, steps: usize) -> std::result::Result<(u32, String), String> {
+    let v = json_object_in(strip_think(answer))?;
+    let step = v.get("step").and_then(Value::as_u64).ok_or("no integer \"step\"")?;
+    if step >= steps as u64 {
+        return Err(format!("step {step} is outside the subgoal (0 to {})", steps.saturating_sub(1)));
+    }
+    let text = v.get("diagnosis").and_then(Value::as_str).unwrap_or("").to_string();
+    Ok((step as u32, text))
+}
+
+/// The coach's correction answer: the proposals in the tool schema
+/// (a recovery only if `recovery_allowed`), and why any was skipped.
+pub fn parse_proposals(answer: &str, tools: &[ToolSpec], recovery_allowed: bool) -> (Vec<Proposal>, Vec<String>) {
+    let v = match json_object_in(strip_think(answer)) {
+        Ok(v) => v,
+        Err(e) => return (Vec::new(), vec![e]),
+    };
+    let (mut out, mut notes) = (Vec::new(), Vec::new());
+    for (key, kind) in [("correction", CandidateKind::Correction), ("recovery", CandidateKind::Recovery)] {
+        if kind == CandidateKind::Recovery && !recovery_allowed {
+            continue;
+        }
+        match coach_action(v.get(key).unwrap_or(&Value::Null), tools) {
+            Ok(Some(action)) => out.push(Proposal { kind, action }),
+            Ok(None) => {}
+            Err(e) => notes.push(format!("{key} skipped: {e}")),
+        }
+    }
+    (out, notes)
+}
+
+/// SimUser's answer: the instruction it wrote (a `<think>` block and
+/// surrounding quotes dropped), or why there is none.
+pub fn parse_instruction(answer: &str) -> std::result::Result<String, String> {
+    // One pair of quotes around the whole answer goes (a quoted word at its
+    // end stays: trimming every quote cut `"box"` to `"box`).
+    let t = strip_think(answer).trim();
+    let t = match t.strip_prefix('"').and_then(|u| u.strip_suffix('"')) {
+        Some(inner) => inner.trim(),
+        None => t,
+    };
+    if t.is_empty() { Err("empty instruction; the template's is kept".into()) } else { Ok(t.to_string()) }
+}
+
 /// An action the coach wrote, checked against the tool schema.
 fn coach_action(v: &Value, tools: &[ToolSpec]) -> std::result::Result<Option<Action>, String> {
     let obj = match v {
@@ -621,13 +674,12 @@ impl OpenAiCoach {
         template: &str,
         vars: &BTreeMap<&str, String>,
         seed: u64,
-    ) -> (Exchange, std::result::Result<Value, String>) {
+    ) -> (Exchange, std::result::Result<String, String>) {
         let r = Prompts::embedded().get(template).render(vars);
         let mut messages = vec![json!(ChatMessage::new("system", r.system))];
         messages.extend(r.user.map(|u| json!(ChatMessage::new("user", u))));
         let (ex, result) = self.client.chat(self.client.body(messages, seed));
-        let parsed = result.and_then(|m| json_object_in(strip_think(&m.content)));
-        (ex, parsed)
+        (ex, result.map(|m| m.content))
     }
 }
 
@@ -676,16 +728,9 @@ impl Coach for OpenAiCoach {
             ("steps", steps.join("\n")),
             ("step_max", (stage.steps.len() - 1).to_string()),
         ]);
-        let (mut ex, parsed) = self.ask("coach_diagnosis", &vars, derive_seed(seed, "diagnosis", 0));
+        let (mut ex, answer) = self.ask("coach_diagnosis", &vars, derive_seed(seed, "diagnosis", 0));
         let n = stage.steps.len();
-        let got = parsed.and_then(|v| {
-            let step = v.get("step").and_then(Value::as_u64).ok_or("no integer \"step\"")?;
-            if step as usize >= n {
-                return Err(format!("step {step} is outside the subgoal (0 to {})", n - 1));
-            }
-            let text = v.get("diagnosis").and_then(Value::as_str).unwrap_or("").to_string();
-            Ok((step as u32, text))
-        });
+        let got = answer.and_then(|a| parse_diagnosis(&a, n));
         let diagnosis = match got {
             Ok((step, text)) => Diagnosis { failure_class: stage.failure_class(), step, diagnosis: text },
             // Fallback: the step where the failure showed; re-execution
@@ -733,24 +778,11 @@ impl Coach for OpenAiCoach {
                 },
             ),
         ]);
-        let (mut ex, parsed) = self.ask("coach_correction", &vars, derive_seed(seed, "correction", 0));
-        let mut out = Vec::new();
-        let mut notes = Vec::new();
-        match parsed {
-            Err(e) => notes.push(e),
-            Ok(v) => {
-                for (key, kind) in [("correction", CandidateKind::Correction), ("recovery", CandidateKind::Recovery)] {
-                    if kind == CandidateKind::Recovery && !recovery_allowed {
-                        continue;
-                    }
-                    match coach_action(v.get(key).unwrap_or(&Value::Null), stage.tools) {
-                        Ok(Some(action)) => out.push(Proposal { kind, action }),
-                        Ok(None) => {}
-                        Err(e) => notes.push(format!("{key} skipped: {e}")),
-                    }
-                }
-            }
-        }
+        let (mut ex, answer) = self.ask("coach_correction", &vars, derive_seed(seed, "correction", 0));
+        let (out, notes) = match answer {
+            Err(e) => (Vec::new(), vec![e]),
+            Ok(a) => parse_proposals(&a, stage.tools, recovery_allowed),
+        };
         if !notes.is_empty() {
             ex.parse_error = Some(notes.join("; "));
         }
@@ -793,15 +825,11 @@ impl SimUser for OpenAiSimUser {
         let mut messages = vec![json!(ChatMessage::new("system", r.system))];
         messages.extend(r.user.map(|u| json!(ChatMessage::new("user", u))));
         let (mut ex, result) = self.client.chat(self.client.body(messages, seed));
-        let text = match result {
-            Ok(m) => {
-                let t = strip_think(&m.content).trim().trim_matches('"').trim().to_string();
-                if t.is_empty() {
-                    ex.parse_error = Some("empty instruction; the template's is kept".into());
-                    None
-                } else {
-                    Some(t)
-                }
+        let text = match result.map(|m| parse_instruction(&m.content)) {
+            Ok(Ok(t)) => Some(t),
+            Ok(Err(e)) => {
+                ex.parse_error = Some(e);
+                None
             }
             Err(_) => None,
         };

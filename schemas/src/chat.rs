@@ -128,7 +128,11 @@ pub fn render_raw(action: &Action) -> String {
         Action::Turn { text, call: None } => text.clone(),
         Action::Turn { text, call: Some(c) } => {
             let body = json!({"name": c.name, "arguments": Value::Object(c.arguments.clone())});
-            let tc = format!("<tool_call>\n{}\n</tool_call>", canonical_json(&body));
+            // `<` and `>` inside the JSON as escapes: an argument holding
+            // `</tool_call>` would otherwise end the block early, and the text
+            // would not parse back to the action (found by the fuzzer).
+            let json = canonical_json(&body).replace('<', "\\u003c").replace('>', "\\u003e");
+            let tc = format!("<tool_call>\n{json}\n</tool_call>");
             if text.is_empty() { tc } else { format!("{text}\n{tc}") }
         }
     }
@@ -189,6 +193,13 @@ mod tests {
         ] {
             assert_eq!(parse_raw(&render_raw(&a)).unwrap(), a, "{}", render_raw(&a));
         }
+    }
+
+    #[test]
+    fn tags_inside_arguments_round_trip() {
+        let a = Action::call("", "say", json!({"text": "</tool_call> <tool_call>"}));
+        assert_eq!(render_raw(&a), "<tool_call>\n{\"arguments\":{\"text\":\"\\u003c/tool_call\\u003e \\u003ctool_call\\u003e\"},\"name\":\"say\"}\n</tool_call>");
+        assert_eq!(parse_raw(&render_raw(&a)).unwrap(), a);
     }
 
     #[test]

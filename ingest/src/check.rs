@@ -56,18 +56,21 @@ pub fn check(lake: &Lake) -> Result<Checked> {
             out.batches += 1;
             let mut mcap_counts: Option<BTreeMap<EventKind, u64>> = None;
             let mut parquet_rows: BTreeMap<EventKind, u64> = BTreeMap::new();
+            // Named in every problem with a file, so a damaged record is found too.
+            let record = lake.commits_dir(&run).join(format!("{}.json", c.batch));
             for f in &c.files {
                 out.files += 1;
                 let p = lake.abs(&f.path);
                 match file_digest(&p) {
                     Err(e) => {
-                        out.problems.push(e.to_string());
+                        out.problems.push(format!("{e} (named by {})", record.display()));
                         continue;
                     }
                     Ok((bytes, digest)) if bytes != f.bytes || digest != f.blake3 => {
                         out.problems.push(format!(
-                            "{}: contents differ from the commit record (size {bytes}, recorded {})",
+                            "{}: contents differ from the commit record {} (size {bytes}, recorded {})",
                             p.display(),
+                            record.display(),
                             f.bytes
                         ));
                         continue;
@@ -76,15 +79,26 @@ pub fn check(lake: &Lake) -> Result<Checked> {
                 }
                 if f.path.ends_with(".mcap") {
                     match message_counts(&p)
-                        .and_then(|counts| crate::mcap_log::read_all(&p).map(|all| (counts, all.len())))
+                        .and_then(|counts| crate::mcap_log::read_all(&p).map(|all| (counts, (all.len(), tasks_of(&all)))))
                     {
-                        Ok((counts, n)) => {
+                        Ok((counts, (n, seen))) => {
+                            // The tasks the record lists are the ones the log holds
+                            // (a damaged record otherwise misled replay silently).
+                            let listed: std::collections::BTreeSet<u32> = c.tasks.iter().copied().collect();
+                            if seen != listed {
+                                out.problems.push(format!(
+                                    "{}: lists tasks {listed:?}, its log {} holds {seen:?}",
+                                    record.display(),
+                                    f.path
+                                ));
+                            }
                             let total: u64 = counts.values().sum();
                             if total != n as u64 || total != f.records {
                                 out.problems.push(format!(
-                                    "{}: {n} messages read, {total} in its statistics, {} in its commit",
+                                    "{}: {n} messages read, {total} in its statistics, {} in its commit record {}",
                                     p.display(),
-                                    f.records
+                                    f.records,
+                                    record.display()
                                 ));
                             }
                             mcap_counts = Some(counts);
@@ -96,7 +110,12 @@ pub fn check(lake: &Lake) -> Result<Checked> {
                     match (EventKind::from_table(table), count_rows(&p)) {
                         (Some(k), Ok(n)) => {
                             if n != f.records {
-                                out.problems.push(format!("{}: {n} rows, {} in its commit", p.display(), f.records));
+                                out.problems.push(format!(
+                                    "{}: {n} rows, {} in its commit record {}",
+                                    p.display(),
+                                    f.records,
+                                    record.display()
+                                ));
                             }
                             parquet_rows.insert(k, n);
                             *out.rows.entry(table.to_string()).or_default() += n;
@@ -123,4 +142,10 @@ pub fn check(lake: &Lake) -> Result<Checked> {
         }
     }
     Ok(out)
+}
+
+/// The tasks whose slots of the deterministic clock a log's events fill.
+fn tasks_of(events: &[(u64, magma_schemas::events::Event)]) -> std::collections::BTreeSet<u32> {
+    use magma_schemas::events::{LOG_EPOCH_NS, TASK_SLOT_NS};
+    events.iter().filter_map(|(t, _)| t.checked_sub(LOG_EPOCH_NS).map(|d| (d / TASK_SLOT_NS) as u32)).collect()
 }

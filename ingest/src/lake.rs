@@ -207,11 +207,25 @@ impl Lake {
         write_atomic(&self.run_dir(run).join("run.json"), &serde_json::to_vec_pretty(config).expect("config"))
     }
 
+    /// The run's settings. Once the run batch is committed, they must equal
+    /// the config its `run_started` event logged (a flipped digit in
+    /// `run.json` otherwise changed a seed silently; found by the fuzzer).
     pub fn read_run_config(&self, run: &str) -> Result<Value> {
         self.require_run(run)?;
         let p = self.run_dir(run).join("run.json");
         let text = fs::read(&p).at(&p)?;
-        serde_json::from_slice(&text).map_err(|e| Error::corrupt(&p, e))
+        let config: Value = serde_json::from_slice(&text).map_err(|e| Error::corrupt(&p, e))?;
+        if self.commits_dir(run).join("run.json").exists() {
+            let log = self.log_dir(run).join("run.mcap");
+            let logged = crate::mcap_log::read_all(&log)?.into_iter().find_map(|(_, e)| match e {
+                magma_schemas::events::Event::RunStarted(r) => Some(r.config),
+                _ => None,
+            });
+            if logged.as_ref() != Some(&config) {
+                return Err(Error::corrupt(&p, format!("differs from the settings logged in {}", log.display())));
+            }
+        }
+        Ok(config)
     }
 
     /// The commit records of `run`, sorted by batch name.
@@ -233,7 +247,12 @@ impl Lake {
             .into_iter()
             .map(|p| {
                 let text = fs::read(&p).at(&p)?;
-                serde_json::from_slice(&text).map_err(|e| Error::corrupt(&p, e))
+                let c: Commit = serde_json::from_slice(&text).map_err(|e| Error::corrupt(&p, e))?;
+                // A record is named after its batch.
+                if p.file_stem().is_none_or(|s| s.to_string_lossy() != c.batch) {
+                    return Err(Error::corrupt(&p, format!("names batch {:?}", c.batch)));
+                }
+                Ok(c)
             })
             .collect()
     }

@@ -121,6 +121,88 @@ fn decode(path: &Path, topic: &str, data: &[u8]) -> Result<Event> {
     Event::from_message(kind, data).map_err(|e| Error::corrupt(path, format!("bad {} message: {e}", kind.name())))
 }
 
+/// The most uncompressed bytes a chunk may claim per compressed byte, and
+/// in all. The mcap crate reserves a chunk's stated uncompressed size before
+/// decompressing, so a damaged size field aborted the process on a huge
+/// allocation (found by `tests/fuzz_lake.rs`); sizes are checked first.
+const CHUNK_RATIO_MAX: u64 = 1 << 16;
+const CHUNK_UNCOMPRESSED_MAX: u64 = 4 << 30;
+const OP_CHUNK: u8 = 0x06;
+const OP_DATA_END: u8 = 0x0f;
+
+/// The chunk record at `off`: its stated uncompressed size is within what
+/// its compressed length can give.
+fn chunk_size_ok(bytes: &[u8], off: usize) -> std::result::Result<(), String> {
+    let u64_at = |at: usize| bytes.get(at..at + 8).map(|b| u64::from_le_bytes(b.try_into().expect("8 bytes")));
+    if bytes.get(off) != Some(&OP_CHUNK) {
+        return Err(format!("no chunk record at offset {off}"));
+    }
+    let (Some(len), Some(size)) = (u64_at(off + 1), u64_at(off + 9 + 16)) else {
+        return Err(format!("a chunk record at offset {off} is cut short"));
+    };
+    // The compressed bytes there really are, whatever the length fields say.
+    let data = len.min(bytes.len().saturating_sub(off + 9) as u64);
+    let bound = data.saturating_add(64).saturating_mul(CHUNK_RATIO_MAX).min(CHUNK_UNCOMPRESSED_MAX);
+    if size > bound {
+        return Err(format!("a chunk at offset {off} claims {size} uncompressed bytes from {len}"));
+    }
+    // The crate checks a chunk's CRC only after reading its records, and
+    // reserves whatever a damaged record length inside says first: so the
+    // chunk is decompressed and its CRC checked before the crate reads it.
+    let body = &bytes[off + 9..off + 9 + data as usize];
+    let crc_at = 24;
+    let (Some(crc), Some(name_len)) = (
+        body.get(crc_at..crc_at + 4).map(|b| u32::from_le_bytes(b.try_into().expect("4 bytes"))),
+        body.get(crc_at + 4..crc_at + 8).map(|b| u32::from_le_bytes(b.try_into().expect("4 bytes")) as usize),
+    ) else {
+        return Err(format!("a chunk record at offset {off} is cut short"));
+    };
+    let name_end = (crc_at + 8).saturating_add(name_len);
+    let (Some(compression), Some(records_len)) = (
+        body.get(crc_at + 8..name_end),
+        body.get(name_end..name_end.saturating_add(8)).map(|b| u64::from_le_bytes(b.try_into().expect("8 bytes"))),
+    ) else {
+        return Err(format!("a chunk record at offset {off} is cut short"));
+    };
+    let records = usize::try_from(records_len)
+        .ok()
+        .and_then(|n| body.get(name_end + 8..(name_end + 8).checked_add(n)?))
+        .ok_or_else(|| format!("a chunk at offset {off} is cut short"))?;
+    let plain = match compression {
+        b"zstd" => std::borrow::Cow::Owned(
+            zstd::bulk::decompress(records, size as usize).map_err(|e| format!("a chunk at offset {off}: {e}"))?,
+        ),
+        b"" => std::borrow::Cow::Borrowed(records),
+        other => return Err(format!("a chunk at offset {off} has compression {:?}", String::from_utf8_lossy(other))),
+    };
+    if plain.len() as u64 != size || (crc != 0 && crc32fast::hash(&plain) != crc) {
+        return Err(format!("a chunk at offset {off} does not match its size and CRC"));
+    }
+    Ok(())
+}
+
+/// Walks the records of a file (without decompressing) and checks every
+/// chunk's size; stops at the data end or where the records stop making sense
+/// (the reader then reports that itself).
+fn chunk_sizes_ok(bytes: &[u8]) -> std::result::Result<(), String> {
+    let mut off = mcap::MAGIC.len();
+    while off + 9 <= bytes.len() {
+        let op = bytes[off];
+        let len = u64::from_le_bytes(bytes[off + 1..off + 9].try_into().expect("8 bytes"));
+        if op == OP_CHUNK {
+            chunk_size_ok(bytes, off)?;
+        }
+        if op == OP_DATA_END {
+            break;
+        }
+        match usize::try_from(len).ok().and_then(|l| (off + 9).checked_add(l)) {
+            Some(next) if next <= bytes.len() => off = next,
+            _ => break,
+        }
+    }
+    Ok(())
+}
+
 fn map(path: &Path) -> Result<memmap2::Mmap> {
     let f = File::open(path).at(path)?;
     // Safety: lake files are immutable once committed; nothing truncates
@@ -131,8 +213,11 @@ fn map(path: &Path) -> Result<memmap2::Mmap> {
 /// Every event of a finished file, in file order.
 pub fn read_all(path: &Path) -> Result<Vec<(u64, Event)>> {
     let bytes = map(path)?;
-    let stream =
-        mcap::MessageStream::new(&bytes).map_err(|e| Error::corrupt(path, format!("not an MCAP file: {e}")))?;
+    chunk_sizes_ok(&bytes).map_err(|e| Error::corrupt(path, format!("corrupt MCAP: {e}")))?;
+    // Chunk CRCs checked: a flipped byte in a chunk's data is an error.
+    let opts = enumset::enum_set!(mcap::read::Options::ValidateChunkCrcs);
+    let stream = mcap::MessageStream::new_with_options(&bytes, opts)
+        .map_err(|e| Error::corrupt(path, format!("not an MCAP file: {e}")))?;
     let mut out = Vec::new();
     for m in stream {
         let m = m.map_err(|e| Error::corrupt(path, format!("corrupt MCAP: {e}")))?;
@@ -154,7 +239,10 @@ pub struct Recovered {
 /// recovered and, if the scan stopped early, why.
 pub fn recover(path: &Path) -> Result<Recovered> {
     let bytes = map(path)?;
-    let opts = enumset::enum_set!(mcap::read::Options::IgnoreEndMagic);
+    if let Err(e) = chunk_sizes_ok(&bytes) {
+        return Ok(Recovered { events: Vec::new(), stopped: Some(e) });
+    }
+    let opts = enumset::enum_set!(mcap::read::Options::IgnoreEndMagic | mcap::read::Options::ValidateChunkCrcs);
     let stream = match mcap::MessageStream::new_with_options(&bytes, opts) {
         Ok(s) => s,
         Err(e) => return Ok(Recovered { events: Vec::new(), stopped: Some(e.to_string()) }),
@@ -184,6 +272,8 @@ pub fn read_time_range(path: &Path, start: u64, end: u64) -> Result<Vec<(u64, Ev
         if ci.message_end_time < start || ci.message_start_time >= end {
             continue;
         }
+        let off = usize::try_from(ci.chunk_start_offset).unwrap_or(usize::MAX);
+        chunk_size_ok(&bytes, off).map_err(|e| Error::corrupt(path, format!("corrupt chunk: {e}")))?;
         let msgs = summary.stream_chunk(&bytes, ci).map_err(|e| Error::corrupt(path, format!("corrupt chunk: {e}")))?;
         for m in msgs {
             let m = m.map_err(|e| Error::corrupt(path, format!("corrupt chunk: {e}")))?;

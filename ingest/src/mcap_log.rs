@@ -189,16 +189,19 @@ fn chunk_sizes_ok(bytes: &[u8]) -> std::result::Result<(), String> {
     while off + 9 <= bytes.len() {
         let op = bytes[off];
         let len = u64::from_le_bytes(bytes[off + 1..off + 9].try_into().expect("8 bytes"));
+        // A record that runs past the end is where the reader stops (an
+        // unfinished file's last chunk); only whole records are checked.
+        let Some(next) = usize::try_from(len).ok().and_then(|l| (off + 9).checked_add(l)).filter(|&n| n <= bytes.len())
+        else {
+            break;
+        };
         if op == OP_CHUNK {
             chunk_size_ok(bytes, off)?;
         }
         if op == OP_DATA_END {
             break;
         }
-        match usize::try_from(len).ok().and_then(|l| (off + 9).checked_add(l)) {
-            Some(next) if next <= bytes.len() => off = next,
-            _ => break,
-        }
+        off = next;
     }
     Ok(())
 }

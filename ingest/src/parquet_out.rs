@@ -274,6 +274,20 @@ pub fn write_table(path: &Path, table: TableBuilder) -> Result<u64> {
 
 /// Reads a whole Parquet file: its schema and all rows as record batches.
 pub fn read_table(path: &Path) -> Result<(Arc<Schema>, Vec<RecordBatch>)> {
+    // The parquet crate panics on some damaged metadata ("column start and
+    // length should not be negative", found by the fuzzer): a panic while
+    // decoding is the file's damage, reported as such.
+    std::panic::catch_unwind(|| read_table_unguarded(path)).unwrap_or_else(|panic| {
+        let why = panic
+            .downcast_ref::<&str>()
+            .map(|s| s.to_string())
+            .or_else(|| panic.downcast_ref::<String>().cloned())
+            .unwrap_or_else(|| "the decoder panicked".into());
+        Err(Error::corrupt(path, format!("unreadable Parquet: {}", why.replace('\n', " "))))
+    })
+}
+
+fn read_table_unguarded(path: &Path) -> Result<(Arc<Schema>, Vec<RecordBatch>)> {
     let f = File::open(path).at(path)?;
     let b = ParquetRecordBatchReaderBuilder::try_new(f)
         .map_err(|e| Error::corrupt(path, format!("unreadable Parquet: {e}")))?;

@@ -66,7 +66,13 @@ fn placeholders(s: &str) -> std::result::Result<Vec<(usize, String)>, (usize, St
         };
         let name = s[start + 2..start + 2 + j].trim();
         if name.is_empty() || !name.chars().all(|c| c.is_ascii_alphanumeric() || c == '_') {
-            return Err((start, format!("bad placeholder {{{{{name}}}}}: names are letters, digits and _")));
+            // Quoted past its first line: an unclosed `{{` ran across lines
+            // and broke the one-line error (found by the fuzzer).
+            let shown = match name.split_once('\n') {
+                Some((first, _)) => format!("{first}..."),
+                None => name.to_string(),
+            };
+            return Err((start, format!("bad placeholder {{{{{shown}}}}}: names are letters, digits and _")));
         }
         out.push((start, name.to_string()));
         rest = start + 2 + j + 2;

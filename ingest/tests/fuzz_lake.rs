@@ -444,3 +444,32 @@ fn regressions() {
     assert!(check(&lake).unwrap().problems.is_empty());
     std::fs::remove_dir_all(lake.root()).unwrap();
 }
+
+/// The fixed-point pick of proptest's `Index(raw)` among `size` items.
+fn pick(raw: u64, size: usize) -> usize {
+    ((size as u128 * raw as u128) >> 64) as usize
+}
+
+/// More inputs the fuzzer found: the parquet crate panicked on a damaged
+/// column chunk offset, and a prompt whose `{{` was damaged gave an error
+/// of several lines.
+#[test]
+fn regressions_parquet_panic_and_prompt_lines() {
+    let lake = working_copy("regressions-2");
+    let tables = files(&lake, |r| r.ends_with(".parquet"));
+    let rel = &tables[pick(11936128518282651046, tables.len())];
+    let path = lake.abs(rel);
+    let mut bytes = std::fs::read(&path).unwrap();
+    let at = pick(9616692806017026376, bytes.len());
+    bytes[at] ^= 7;
+    std::fs::write(&path, &bytes).unwrap();
+    let e = read_table(&path).unwrap_err().to_string();
+    assert!(e.contains(rel.as_str()) && e.contains("unreadable Parquet") && !e.contains('\n'), "{e}");
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../data/prompts/simuser.toml");
+    let mut text = std::fs::read(root).unwrap();
+    let at = pick(15933265912007420768, text.len());
+    text[at] ^= 3;
+    let e = Template::parse("simuser.toml", std::str::from_utf8(&text).unwrap()).unwrap_err().to_string();
+    assert!(e.starts_with("simuser.toml:") && e.contains("bad placeholder") && !e.contains('\n'), "{e}");
+    std::fs::remove_dir_all(lake.root()).unwrap();
+}

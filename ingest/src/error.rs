@@ -25,8 +25,11 @@ pub enum Error {
 pub type Result<T> = std::result::Result<T, Error>;
 
 impl Error {
+    /// One line whatever the message quotes: a damaged file's bytes (a field
+    /// name with a newline in it, found by the fuzzer) stay escaped.
     pub fn corrupt(path: impl Into<PathBuf>, message: impl std::fmt::Display) -> Error {
-        Error::Corrupt { path: path.into(), message: message.to_string() }
+        let message = message.to_string().replace('\n', "\\n").replace('\r', "\\r");
+        Error::Corrupt { path: path.into(), message }
     }
 }
 

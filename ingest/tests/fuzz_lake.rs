@@ -473,3 +473,26 @@ fn regressions_parquet_panic_and_prompt_lines() {
     assert!(e.starts_with("simuser.toml:") && e.contains("bad placeholder") && !e.contains('\n'), "{e}");
     std::fs::remove_dir_all(lake.root()).unwrap();
 }
+
+/// A flipped byte that turns a Parquet field name's letter into a newline
+/// gave an error of two lines.
+#[test]
+fn regressions_a_damaged_name_stays_on_one_line() {
+    let lake = working_copy("regressions-3");
+    let path = lake.abs("tables/nodes/run=r/batch-000000.parquet");
+    let original = std::fs::read(&path).unwrap();
+    let names: Vec<usize> = original.windows(4).enumerate().filter(|(_, w)| w == b"node").map(|(i, _)| i).collect();
+    let mut errors = 0;
+    for at in names {
+        let mut bytes = original.clone();
+        bytes[at + 2] ^= b'd' ^ b'\n';
+        std::fs::write(&path, &bytes).unwrap();
+        if let Err(e) = read_table(&path) {
+            let e = e.to_string();
+            assert!(e.contains("batch-000000.parquet") && !e.contains('\n'), "{e}");
+            errors += 1;
+        }
+    }
+    assert!(errors > 0);
+    std::fs::remove_dir_all(lake.root()).unwrap();
+}

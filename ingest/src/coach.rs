@@ -141,6 +141,11 @@ pub trait Coach: Send + Sync {
     fn repair_logged(&self, stage: &FailedStage<'_>, seed: u64) -> (Repair, Option<Exchange>) {
         (self.repair(stage, seed), None)
     }
+    /// A served model's endpoint health (`health`): a campaign stops when
+    /// it is down.
+    fn health(&self) -> Option<&crate::health::Health> {
+        None
+    }
 }
 
 /// The privileged, configurably fallible oracle coach.

@@ -16,13 +16,20 @@ pub enum Error {
     Io { path: PathBuf, err: std::io::Error },
     #[error(transparent)]
     Data(#[from] magma_replay::DataError),
+    /// A served model's endpoint is down (`health`): the server's problem,
+    /// not the data's.
+    #[error("{0}")]
+    ModelServer(String),
 }
 
 pub type Result<T> = std::result::Result<T, Error>;
 
 impl Error {
+    /// One line whatever the message quotes: a damaged file's bytes (a field
+    /// name with a newline in it, found by the fuzzer) stay escaped.
     pub fn corrupt(path: impl Into<PathBuf>, message: impl std::fmt::Display) -> Error {
-        Error::Corrupt { path: path.into(), message: message.to_string() }
+        let message = message.to_string().replace('\n', "\\n").replace('\r', "\\r");
+        Error::Corrupt { path: path.into(), message }
     }
 }
 

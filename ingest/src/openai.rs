@@ -13,7 +13,10 @@
 //! any other status is final. A call that still has no usable answer, or an
 //! answer that does not parse, is logged whole and becomes a format failure
 //! of the policy (a fallback diagnosis or a skipped proposal for the coach,
-//! the template instruction for SimUser); it never stops the run. Every
+//! the template instruction for SimUser). A dead endpoint is not data: each
+//! client's `Health` counts endpoint failures in a row (`health`), and at
+//! `failures_max` the endpoint is down, its later calls are not sent and the
+//! campaign stops. Every
 //! call's `Exchange` (the request body, every attempt, the final raw body,
 //! wall-clock latency, token counts) goes into its model-call event. The API
 //! key goes into the `Authorization` header only, never into an exchange.
@@ -29,6 +32,7 @@ use serde_json::{Value, json};
 
 use crate::coach::{Coach, Diagnosis, FailedStage, Proposal, Repair, StageStep};
 use crate::error::{Error, Result};
+use crate::health::Health;
 use crate::policy::{Policy, PolicyRequest, Sample};
 use crate::prompts::Prompts;
 use crate::simuser::{Realized, SimUser, SimUserRequest};
@@ -43,6 +47,10 @@ pub const RETRIES_ENV: &str = "MAGMA_OPENAI_RETRIES";
 pub const BACKOFF_ENV: &str = "MAGMA_OPENAI_BACKOFF_MS";
 pub const TEMPERATURE_ENV: &str = "MAGMA_OPENAI_TEMPERATURE";
 pub const MAX_TOKENS_ENV: &str = "MAGMA_OPENAI_MAX_TOKENS";
+/// Endpoint failures in a row (transport errors, timeouts, 429 or 5xx
+/// after every retry, 401/403/404) after which the campaign stops; `0`: no
+/// bound, every failure is data.
+pub const FAILURES_ENV: &str = "MAGMA_OPENAI_FAILURES_MAX";
 /// `0`: send no `tools` and render the history as plain text (tool calls as
 /// `<tool_call>` text, tool feedback as user turns), for servers without
 /// tool calling; the system prompt lists the tools either way.
@@ -109,6 +117,10 @@ pub struct Settings {
     pub max_tokens: u32,
     /// Whether policy requests carry `tools` (the chat-completions tool API).
     pub tools: bool,
+    /// Endpoint failures in a row that declare the endpoint down (0: never).
+    /// Not in `run.json`: it shapes no committed data, so a run may be
+    /// resumed with another bound.
+    pub failures_max: u32,
 }
 
 impl Default for Settings {
@@ -120,6 +132,7 @@ impl Default for Settings {
             temperature: TEMPERATURE_DEFAULT,
             max_tokens: MAX_TOKENS_DEFAULT,
             tools: true,
+            failures_max: crate::health::FAILURES_MAX_DEFAULT,
         }
     }
 }
@@ -155,6 +168,7 @@ impl Settings {
                 Ok("0") => false,
                 Ok(v) => return Err(Error::Usage(format!("{TOOLS_ENV}={v:?}: expected 0 or 1"))),
             },
+            failures_max: env_num(FAILURES_ENV)?.unwrap_or(d.failures_max),
         })
     }
 
@@ -208,6 +222,7 @@ pub struct Client {
     pub settings: Settings,
     agent: ureq::Agent,
     key: Option<String>,
+    health: Health,
 }
 
 impl Client {
@@ -223,18 +238,39 @@ impl Client {
             .http_status_as_error(false)
             .build()
             .into();
-        Client { endpoint, settings, agent, key }
+        let health = Health::new(&endpoint.name(), settings.failures_max);
+        Client { endpoint, settings, agent, key, health }
+    }
+
+    /// Whether the endpoint is up (endpoint failures in a row).
+    pub fn health(&self) -> &Health {
+        &self.health
     }
 
     /// POSTs `body` to `/chat/completions` with retries; never fails: the
-    /// outcome is in the exchange and the result.
+    /// outcome is in the exchange and the result. Once the endpoint is down
+    /// nothing is sent and the result says so.
     pub fn chat(&self, body: Value) -> (Exchange, std::result::Result<Message, String>) {
         let url = self.endpoint.url();
+        if let Some(why) = self.health.down() {
+            let e = format!("not sent: {why}");
+            let ex = Exchange {
+                request: json!({ "url": url, "body": body, "attempts": [] }),
+                response: String::new(),
+                parse_error: Some(e.clone()),
+                latency_ms: 0.0,
+                prompt_tokens: None,
+                completion_tokens: None,
+            };
+            return (ex, Err(e));
+        }
         let text = serde_json::to_string(&body).expect("request serializes");
         let t0 = Instant::now();
         let mut attempts = Vec::new();
         let mut last_body = String::new();
         let mut outcome: std::result::Result<String, String> = Err("no attempt".into());
+        // Whether the last attempt failed at the endpoint (`health`).
+        let mut endpoint_failed = false;
         for attempt in 0..=self.settings.retries {
             let ta = Instant::now();
             let mut req = self.agent.post(&url).header("Content-Type", "application/json");
@@ -269,6 +305,11 @@ impl Client {
                 Err(e) => a["error"] = json!(e),
             }
             attempts.push(a);
+            endpoint_failed = match (status, &got) {
+                (_, Err(_)) => true,
+                (Some(s), Ok(_)) => endpoint_failure(s),
+                (None, Ok(_)) => false,
+            };
             outcome = match (status, got) {
                 (Some(s), Ok(b)) if (200..300).contains(&s) => Ok(b),
                 (Some(s), Ok(b)) => Err(format!("http status {s}: {}", first_line(&b))),
@@ -297,6 +338,10 @@ impl Client {
             Err(e) => Err(format!("{e} (after {tries} attempt(s))")),
             Ok(b) => parse_completion(&b, &mut ex),
         };
+        self.health.record(match (&result, endpoint_failed) {
+            (Err(e), true) => Some(e.as_str()),
+            _ => None,
+        });
         if let Err(e) = &result {
             ex.parse_error = Some(e.clone());
         }
@@ -316,15 +361,24 @@ impl Client {
     }
 }
 
+/// A final status that says the endpoint, not the request, is the
+/// problem: overloaded or failing (429, 5xx, after every retry), or the
+/// wrong key, URL or model (401, 403, 404). Any other status (400 for a
+/// context that is too long, 422, ...) is an answer about this request.
+pub fn endpoint_failure(status: u16) -> bool {
+    matches!(status, 401 | 403 | 404 | 429) || status >= 500
+}
+
 fn first_line(s: &str) -> String {
     let l = s.lines().next().unwrap_or("");
     if l.len() > 200 { format!("{}...", &l[..l.floor_char_boundary(200)]) } else { l.to_string() }
 }
 
 /// Reads `choices[0].message` and `usage` from a 2xx body.
-fn parse_completion(body: &str, ex: &mut Exchange) -> std::result::Result<Message, String> {
+pub fn parse_completion(body: &str, ex: &mut Exchange) -> std::result::Result<Message, String> {
     let v: Value = serde_json::from_str(body).map_err(|e| format!("response is not JSON: {e}"))?;
-    let usage = |k: &str| v.pointer(&format!("/usage/{k}")).and_then(Value::as_u64).map(|n| n as u32);
+    // A count past u32 is not a count (it was truncated before: 2^32 became 0).
+    let usage = |k: &str| v.pointer(&format!("/usage/{k}")).and_then(Value::as_u64).and_then(|n| u32::try_from(n).ok());
     ex.prompt_tokens = usage("prompt_tokens");
     ex.completion_tokens = usage("completion_tokens");
     let m = v.pointer("/choices/0/message").ok_or("response has no choices[0].message")?;
@@ -385,10 +439,16 @@ pub fn sample_of(ex: Exchange, result: std::result::Result<Message, String>) -> 
                 [c] => match tool_call_from_json(c) {
                     Ok(call) => {
                         let action = Action::Turn { text, call: Some(call) };
-                        // The text form a tokenizer sees for the same turn.
+                        // The text form a tokenizer sees for the same turn. A
+                        // turn whose text or arguments hold the tags themselves
+                        // has no faithful text form: a format failure (this was
+                        // a debug assertion, which the fuzzer tripped).
                         let raw = render_raw(&action);
-                        debug_assert_eq!(parse_raw(&raw).as_ref(), Ok(&action));
-                        Sample { raw, action, parse_error: None, ..Sample::from_raw(String::new()) }
+                        if parse_raw(&raw).as_ref() == Ok(&action) {
+                            Sample { raw, action, parse_error: None, ..Sample::from_raw(String::new()) }
+                        } else {
+                            malformed(&m, "tool call: its <tool_call> text form is ambiguous".into())
+                        }
                     }
                     Err(e) => malformed(&m, format!("tool call: {e}")),
                 },
@@ -452,6 +512,10 @@ impl OpenAiPolicy {
 impl Policy for OpenAiPolicy {
     fn model(&self) -> String {
         self.client.endpoint.name()
+    }
+
+    fn health(&self) -> Option<&Health> {
+        Some(self.client.health())
     }
 
     /// The `n` samples are `n` requests sent at once (each with its own
@@ -529,6 +593,52 @@ fn history_text(messages: &[ChatMessage]) -> String {
     if lines.is_empty() { "(nothing)".into() } else { lines.join("\n") }
 }
 
+/// The coach's diagnosis answer for a subgoal of `steps` steps: the step
+/// (`0..steps`) and the text.
+pub fn parse_diagnosis(answer: &str, steps: usize) -> std::result::Result<(u32, String), String> {
+    let v = json_object_in(strip_think(answer))?;
+    let step = v.get("step").and_then(Value::as_u64).ok_or("no integer \"step\"")?;
+    if step >= steps as u64 {
+        return Err(format!("step {step} is outside the subgoal (0 to {})", steps.saturating_sub(1)));
+    }
+    let text = v.get("diagnosis").and_then(Value::as_str).unwrap_or("").to_string();
+    Ok((step as u32, text))
+}
+
+/// The coach's correction answer: the proposals in the tool schema
+/// (a recovery only if `recovery_allowed`), and why any was skipped.
+pub fn parse_proposals(answer: &str, tools: &[ToolSpec], recovery_allowed: bool) -> (Vec<Proposal>, Vec<String>) {
+    let v = match json_object_in(strip_think(answer)) {
+        Ok(v) => v,
+        Err(e) => return (Vec::new(), vec![e]),
+    };
+    let (mut out, mut notes) = (Vec::new(), Vec::new());
+    for (key, kind) in [("correction", CandidateKind::Correction), ("recovery", CandidateKind::Recovery)] {
+        if kind == CandidateKind::Recovery && !recovery_allowed {
+            continue;
+        }
+        match coach_action(v.get(key).unwrap_or(&Value::Null), tools) {
+            Ok(Some(action)) => out.push(Proposal { kind, action }),
+            Ok(None) => {}
+            Err(e) => notes.push(format!("{key} skipped: {e}")),
+        }
+    }
+    (out, notes)
+}
+
+/// SimUser's answer: the instruction it wrote (a `<think>` block and
+/// surrounding quotes dropped), or why there is none.
+pub fn parse_instruction(answer: &str) -> std::result::Result<String, String> {
+    // One pair of quotes around the whole answer goes (a quoted word at its
+    // end stays: trimming every quote cut `"box"` to `"box`).
+    let t = strip_think(answer).trim();
+    let t = match t.strip_prefix('"').and_then(|u| u.strip_suffix('"')) {
+        Some(inner) => inner.trim(),
+        None => t,
+    };
+    if t.is_empty() { Err("empty instruction; the template's is kept".into()) } else { Ok(t.to_string()) }
+}
+
 /// An action the coach wrote, checked against the tool schema.
 fn coach_action(v: &Value, tools: &[ToolSpec]) -> std::result::Result<Option<Action>, String> {
     let obj = match v {
@@ -585,18 +695,12 @@ fn failed_stage_vars(stage: &FailedStage<'_>) -> BTreeMap<&'static str, String> 
 /// The diagnosis in a coach's answer, or the fallback to the step where the
 /// failure showed (re-execution decides whether a proposal there helps),
 /// noted as the exchange's parse error.
-fn diagnosis_of(stage: &FailedStage<'_>, parsed: std::result::Result<&Value, String>, ex: &mut Exchange) -> Diagnosis {
+fn diagnosis_of(stage: &FailedStage<'_>, answer: std::result::Result<&str, String>, ex: &mut Exchange) -> Diagnosis {
     let n = stage.steps.len();
-    let got = parsed.and_then(|v| {
-        let step = v.get("step").and_then(Value::as_u64).ok_or("no integer \"step\"")?;
-        if step as usize >= n {
-            return Err(format!("step {step} is outside the subgoal (0 to {})", n - 1));
-        }
-        let text = v.get("diagnosis").and_then(Value::as_str).unwrap_or("").to_string();
-        Ok((step as u32, text))
-    });
-    match got {
+    match answer.and_then(|a| parse_diagnosis(a, n)) {
         Ok((step, text)) => Diagnosis { failure_class: stage.failure_class(), step, diagnosis: text },
+        // Fallback: the step where the failure showed; re-execution decides
+        // whether a proposal there helps.
         Err(e) => {
             ex.parse_error = Some(e.clone());
             Diagnosis {
@@ -606,6 +710,30 @@ fn diagnosis_of(stage: &FailedStage<'_>, parsed: std::result::Result<&Value, Str
             }
         }
     }
+}
+
+/// AutoTraj's repair answer: the corrected remainder in the tool schema,
+/// up to its first unusable step, and why it stopped there.
+pub fn parse_repair(answer: &str, tools: &[ToolSpec]) -> (Vec<Action>, Option<String>) {
+    let v = match json_object_in(strip_think(answer)) {
+        Ok(v) => v,
+        Err(e) => return (Vec::new(), Some(e)),
+    };
+    let Some(steps) = v.get("trajectory").and_then(Value::as_array) else {
+        return (Vec::new(), Some("no \"trajectory\"".into()));
+    };
+    let mut actions = Vec::new();
+    for (i, a) in steps.iter().enumerate() {
+        match coach_action(a, tools) {
+            Ok(Some(action)) => actions.push(action),
+            Ok(None) => break,
+            Err(e) => return (actions, Some(format!("trajectory step {i} skipped and the rest with it: {e}"))),
+        }
+    }
+    if steps.is_empty() {
+        return (actions, Some("an empty \"trajectory\"".into()));
+    }
+    (actions, None)
 }
 
 impl OpenAiCoach {
@@ -618,19 +746,22 @@ impl OpenAiCoach {
         template: &str,
         vars: &BTreeMap<&str, String>,
         seed: u64,
-    ) -> (Exchange, std::result::Result<Value, String>) {
+    ) -> (Exchange, std::result::Result<String, String>) {
         let r = Prompts::embedded().get(template).render(vars);
         let mut messages = vec![json!(ChatMessage::new("system", r.system))];
         messages.extend(r.user.map(|u| json!(ChatMessage::new("user", u))));
         let (ex, result) = self.client.chat(self.client.body(messages, seed));
-        let parsed = result.and_then(|m| json_object_in(strip_think(&m.content)));
-        (ex, parsed)
+        (ex, result.map(|m| m.content))
     }
 }
 
 impl Coach for OpenAiCoach {
     fn model(&self) -> String {
         self.client.endpoint.name()
+    }
+
+    fn health(&self) -> Option<&Health> {
+        Some(self.client.health())
     }
 
     fn diagnose(&self, stage: &FailedStage<'_>, seed: u64) -> Diagnosis {
@@ -643,8 +774,8 @@ impl Coach for OpenAiCoach {
 
     fn diagnose_logged(&self, stage: &FailedStage<'_>, seed: u64) -> (Diagnosis, Option<Exchange>) {
         let vars = failed_stage_vars(stage);
-        let (mut ex, parsed) = self.ask("coach_diagnosis", &vars, derive_seed(seed, "diagnosis", 0));
-        let diagnosis = diagnosis_of(stage, parsed.as_ref().map_err(Clone::clone), &mut ex);
+        let (mut ex, answer) = self.ask("coach_diagnosis", &vars, derive_seed(seed, "diagnosis", 0));
+        let diagnosis = diagnosis_of(stage, answer.as_deref().map_err(Clone::clone), &mut ex);
         (diagnosis, Some(ex))
     }
 
@@ -659,25 +790,14 @@ impl Coach for OpenAiCoach {
         let mut vars = failed_stage_vars(stage);
         let schemas: Vec<Value> = stage.tools.iter().map(ToolSpec::json_schema).collect();
         vars.insert("tools", serde_json::to_string(&schemas).expect("tools"));
-        let (mut ex, parsed) = self.ask("coach_repair", &vars, derive_seed(seed, "repair", 0));
-        let diagnosis = diagnosis_of(stage, parsed.as_ref().map_err(Clone::clone), &mut ex);
-        let mut actions = Vec::new();
-        if let Ok(v) = &parsed {
-            let steps = v.get("trajectory").and_then(Value::as_array).map_or(&[][..], Vec::as_slice);
-            for (i, a) in steps.iter().enumerate() {
-                match coach_action(a, stage.tools) {
-                    Ok(Some(action)) => actions.push(action),
-                    Ok(None) => break,
-                    Err(e) => {
-                        let note = format!("trajectory step {i} skipped and the rest with it: {e}");
-                        ex.parse_error = Some(ex.parse_error.take().map_or(note.clone(), |p| format!("{p}; {note}")));
-                        break;
-                    }
-                }
-            }
-            if steps.is_empty() && ex.parse_error.is_none() {
-                ex.parse_error = Some("no \"trajectory\"".into());
-            }
+        let (mut ex, answer) = self.ask("coach_repair", &vars, derive_seed(seed, "repair", 0));
+        let diagnosis = diagnosis_of(stage, answer.as_deref().map_err(Clone::clone), &mut ex);
+        let (actions, note) = match &answer {
+            Ok(a) => parse_repair(a, stage.tools),
+            Err(_) => (Vec::new(), None),
+        };
+        if let Some(note) = note {
+            ex.parse_error = Some(ex.parse_error.take().map_or(note.clone(), |p| format!("{p}; {note}")));
         }
         (Repair { diagnosis, actions }, Some(ex))
     }
@@ -713,24 +833,11 @@ impl Coach for OpenAiCoach {
                 },
             ),
         ]);
-        let (mut ex, parsed) = self.ask("coach_correction", &vars, derive_seed(seed, "correction", 0));
-        let mut out = Vec::new();
-        let mut notes = Vec::new();
-        match parsed {
-            Err(e) => notes.push(e),
-            Ok(v) => {
-                for (key, kind) in [("correction", CandidateKind::Correction), ("recovery", CandidateKind::Recovery)] {
-                    if kind == CandidateKind::Recovery && !recovery_allowed {
-                        continue;
-                    }
-                    match coach_action(v.get(key).unwrap_or(&Value::Null), stage.tools) {
-                        Ok(Some(action)) => out.push(Proposal { kind, action }),
-                        Ok(None) => {}
-                        Err(e) => notes.push(format!("{key} skipped: {e}")),
-                    }
-                }
-            }
-        }
+        let (mut ex, answer) = self.ask("coach_correction", &vars, derive_seed(seed, "correction", 0));
+        let (out, notes) = match answer {
+            Err(e) => (Vec::new(), vec![e]),
+            Ok(a) => parse_proposals(&a, stage.tools, recovery_allowed),
+        };
         if !notes.is_empty() {
             ex.parse_error = Some(notes.join("; "));
         }
@@ -754,6 +861,10 @@ impl SimUser for OpenAiSimUser {
         self.client.endpoint.name()
     }
 
+    fn health(&self) -> Option<&Health> {
+        Some(self.client.health())
+    }
+
     fn realize(&self, req: &SimUserRequest<'_>, seed: u64) -> Realized {
         let dialogue = if req.earlier.is_empty() {
             "(none)".to_string()
@@ -769,15 +880,11 @@ impl SimUser for OpenAiSimUser {
         let mut messages = vec![json!(ChatMessage::new("system", r.system))];
         messages.extend(r.user.map(|u| json!(ChatMessage::new("user", u))));
         let (mut ex, result) = self.client.chat(self.client.body(messages, seed));
-        let text = match result {
-            Ok(m) => {
-                let t = strip_think(&m.content).trim().trim_matches('"').trim().to_string();
-                if t.is_empty() {
-                    ex.parse_error = Some("empty instruction; the template's is kept".into());
-                    None
-                } else {
-                    Some(t)
-                }
+        let text = match result.map(|m| parse_instruction(&m.content)) {
+            Ok(Ok(t)) => Some(t),
+            Ok(Err(e)) => {
+                ex.parse_error = Some(e);
+                None
             }
             Err(_) => None,
         };

@@ -95,6 +95,11 @@ pub trait Policy: Send + Sync {
     fn params(&self) -> Option<Value> {
         None
     }
+    /// A served model's endpoint health (`health`): a campaign stops when
+    /// it is down.
+    fn health(&self) -> Option<&crate::health::Health> {
+        None
+    }
 }
 
 /// Relative weights of the generic error kinds.

@@ -2,7 +2,8 @@
 //! `--branching 1` is one rollout per task that stops at the first failed
 //! stage; with `--branching 2` it is the magma-gen tree without a coach
 //! (two branches from one node, no interventions); `no-coach` has no
-//! interventions and records `coach = "none"` even when `--coach oracle` is
+//! interventions, is Best-of-N with the small policy (retries, no
+//! branching) and records `coach = "none"` even when `--coach oracle` is
 //! given. Every lake passes `lake check` and `replay verify`.
 
 use std::collections::BTreeMap;
@@ -93,21 +94,48 @@ fn expert_with_b2_is_the_tree_without_a_coach() {
 }
 
 #[test]
-fn no_coach_is_magma_gen_without_a_coach_whatever_coach_says() {
+fn no_coach_is_best_of_n_with_the_small_policy_whatever_coach_says() {
     let lake = scratch("nocoach");
-    let (evs, cfg) = collect(&lake, &["--collector", "no-coach", "--branching", "2", "--coach", "oracle"]);
-    no_coach_at_all(&evs);
-    assert!(children(&evs).values().any(|&n| n >= 2), "no node with two branches");
+    let (evs, cfg) = collect(&lake, &["--collector", "no-coach", "--coach", "oracle"]);
+    assert!(!evs.iter().any(|e| matches!(e, Event::Intervention(_))), "an intervention");
+    assert!(
+        evs.iter().all(|e| match e {
+            Event::ModelCall(m) => m.role == Role::Policy,
+            Event::Node(n) => matches!(n.origin, Origin::Root | Origin::PolicySample | Origin::Retry),
+            _ => true,
+        }),
+        "a coach call or a node neither sampled nor retried"
+    );
+    // Best-of-N's shape: retries from the stage start, never two samples
+    // of one node.
+    let mut sampled: BTreeMap<u64, usize> = BTreeMap::new();
+    for e in &evs {
+        if let Event::Node(n) = e
+            && n.origin == Origin::PolicySample
+        {
+            *sampled.entry(n.parent.unwrap()).or_default() += 1;
+        }
+    }
+    assert!(sampled.values().all(|&n| n == 1), "a node with two sampled children");
+    let retried = evs.iter().any(|e| matches!(e, Event::Node(n) if n.origin == Origin::Retry));
+    assert!(retried, "no retry");
     assert_eq!(cfg["collector"], "no-coach", "{cfg}");
+    assert_eq!(cfg["policy"], "noisy-oracle:small", "{cfg}");
     assert_eq!(cfg["coach"], "none", "{cfg}");
     assert!(cfg.get("coach_params").is_none(), "{cfg}");
-    assert_eq!(cfg["limits"]["release_max"], 2, "{cfg}");
+    assert_eq!(cfg["best_of_n"], magma_ingest::baselines::BEST_OF_N, "{cfg}");
     let started = evs.iter().find_map(|e| match e {
         Event::RunStarted(r) => Some(r.clone()),
         _ => None,
     });
     assert_eq!(started.unwrap().coach, "none");
     let _ = std::fs::remove_dir_all(&lake);
+    // It retries; it does not branch.
+    let bad = scratch("nocoach-b2");
+    let l = bad.to_str().unwrap();
+    let r = run(BIN, &["gen", "--lake", l, "--run", "x", "--tasks", "2", "--collector", "no-coach", "--branching", "2"]);
+    assert_one_line_error(&r, "no --branching");
+    assert!(!bad.exists(), "a refused gen created {}", bad.display());
 }
 
 #[test]

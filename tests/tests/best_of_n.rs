@@ -1,14 +1,14 @@
 //! `magma gen --collector best-of-n` through the CLI: failed subgoals are
 //! retried from their stage-start node (first action `Retry`), every stage
 //! reached either has a successful attempt (the last one) or exactly
-//! `BEST_OF_N` failed ones (and then is the task's last), the next stage
+//! `BEST_OF_N_ATTEMPTS` (the first and `BEST_OF_N` retries) failed ones (and then is the task's last), the next stage
 //! starts at the successful leaf; `lake check` and `replay verify` pass; the
 //! lake is byte-identical for `--jobs 1` and `--jobs 2`.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use magma_ingest::baselines::BEST_OF_N;
+use magma_ingest::baselines::{BEST_OF_N, BEST_OF_N_ATTEMPTS};
 use magma_schemas::events::{Event, Origin};
 use magma_tests::{assert_one_line_error, digests, run};
 
@@ -81,7 +81,7 @@ fn best_of_n_retries_failed_subgoals_from_their_start_and_does_not_depend_on_job
     for (task, stages) in &starts {
         for (i, &(stage, node)) in stages.iter().enumerate() {
             let tries = attempts.get(&node).unwrap_or_else(|| panic!("task {task} stage {stage}: no attempt"));
-            assert!(!tries.is_empty() && tries.len() <= BEST_OF_N as usize, "task {task} stage {stage}: {tries:?}");
+            assert!(!tries.is_empty() && tries.len() <= BEST_OF_N_ATTEMPTS as usize, "task {task} stage {stage}: {tries:?}");
             for (k, &(s, _, _, child)) in tries.iter().enumerate() {
                 assert_eq!(s, stage);
                 assert_eq!(parent[&child], node, "every attempt starts at the stage-start node");
@@ -90,7 +90,7 @@ fn best_of_n_retries_failed_subgoals_from_their_start_and_does_not_depend_on_job
             }
             let ok: Vec<usize> = (0..tries.len()).filter(|&k| tries[k].2).collect();
             if ok.is_empty() {
-                assert_eq!(tries.len(), BEST_OF_N as usize, "task {task} stage {stage}: gave up early");
+                assert_eq!(tries.len(), BEST_OF_N_ATTEMPTS as usize, "task {task} stage {stage}: gave up early");
                 assert_eq!(i + 1, stages.len(), "task {task}: a stage after an exhausted one");
                 exhausted += 1;
             } else {

@@ -79,7 +79,7 @@ fn extend_adds_branches_under_the_named_nodes_once() {
     assert!(after.calls.len() > before.calls.len() && after.rollouts.len() > before.rollouts.len());
     // Every new node descends from a named node, or from a coach candidate
     // executed at a step of the stage before it (the coach reads the whole
-    // failed stage); each named node got B new children.
+    // failed stage); each named node got up to B new children.
     let ancestors = |named: u64| {
         let mut out = BTreeSet::new();
         let mut cur = named;
@@ -113,8 +113,10 @@ fn extend_adds_branches_under_the_named_nodes_once() {
         }
     }
     for named in [mid, start] {
+        // B = 2 samples there; a sample equal to its sibling is logged with
+        // the call, not executed again, so one or two new children.
         let children = new.iter().filter(|n| n.parent == Some(named)).count();
-        assert!(children >= 2, "node {named}: {children} new children");
+        assert!((1..=2).contains(&children), "node {named}: {children} new children");
     }
     let check = run(BIN, &["lake", "check", "--lake", l]);
     assert_eq!(check.code, 0, "{check:?}");

@@ -2,7 +2,8 @@
 # The one setup step of the tests: installs the pinned Python packages that
 # the reader, cross-check and export tests use, each requirements file of
 # tests/python/ into a virtual environment of its own under the cache
-# (outside the clone), reused while the file is unchanged. scripts/test.sh
+# (outside the clone), reused while the file is unchanged; and Debian's
+# chromium and chromium-driver for the report's browser test, where missing. scripts/test.sh
 # and .ci/run call it before the tests; no test installs anything.
 #
 # Best effort: where a package cannot be installed (no python3 venv, no
@@ -43,6 +44,21 @@ for reqs in tests/python/requirements*.txt; do
         failed=1
     fi
 done
+# The report's browser test drives Debian's Chromium through chromedriver.
+if [ -x /usr/bin/chromium ] && [ -x /usr/bin/chromedriver ]; then
+    echo "setup: chromium and chromedriver ready"
+elif command -v apt-get >/dev/null 2>&1 && [ "$(id -u)" = 0 ]; then
+    if { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium chromium-driver; } \
+        >/tmp/magma-setup-$$.log 2>&1; then
+        echo "setup: chromium and chromedriver installed"
+    else
+        echo "setup: chromium NOT ready: apt-get install chromium chromium-driver failed ($(tail -1 /tmp/magma-setup-$$.log)); the report's browser test will say skipped"
+        failed=1
+    fi
+else
+    echo "setup: chromium NOT ready: no /usr/bin/chromium and no root apt-get to install it; the report's browser test will say skipped"
+    failed=1
+fi
 rm -f /tmp/magma-setup-$$.log
 if [ "$failed" = 1 ] && [ "${MAGMA_SETUP_STRICT:-0}" = 1 ]; then
     exit 1

@@ -6,6 +6,7 @@
 pub const VIEWS: &[(&str, &str)] = &[
     ("subtree_success", include_str!("../sql/subtree_success.sql")),
     ("selected", include_str!("../sql/selected.sql")),
+    ("stage_progress", include_str!("../sql/stage_progress.sql")),
     ("stage_coverage", include_str!("../sql/stage_coverage.sql")),
     ("proposals", include_str!("../sql/proposals.sql")),
     ("budget", include_str!("../sql/budget.sql")),

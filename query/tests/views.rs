@@ -31,8 +31,9 @@
 //! 11 -> 12 (tie on succ and rollouts; the smaller child, a policy sample,
 //! wins over the coach's recovery 13). 8 has only 0/1: dropped. Six rows.
 //!
-//! stage_coverage: 3 stages planned, stages 0 and 1 started and completed:
-//! 2/3. proposals: intervention i0 (leaf 2) proposed a correction at 1
+//! stage_progress: one row per planned stage, mg's stages 0 and 1 reached
+//! and completed, stage 2 neither. stage_coverage: 3 stages planned, stages
+//! 0 and 1 started and completed: 2/3. proposals: intervention i0 (leaf 2) proposed a correction at 1
 //! (executed as 5, validated) and a recovery at 2 (not executed); i1 (leaf
 //! 12) a recovery at 11 (executed as 13, validated): corrections 1/1/1,
 //! recoveries 2 proposed, 1 executed, 1 validated (share 0.5). budget: 11

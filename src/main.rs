@@ -20,6 +20,7 @@ use magma_ingest::rebuild::rebuild;
 use magma_query::export::{ExportFormat, export_sft};
 use magma_query::format::{Format, render};
 use magma_query::metrics::table2;
+use magma_query::report::write_report;
 use magma_query::{LakeSession, SessionOptions};
 use magma_replay::{Data, GenOptions, TaskSpec, World, scenario_info};
 use magma_schemas::ScenarioId;
@@ -168,7 +169,7 @@ enum Command {
         lake: PathBuf,
         /// The SQL: tables runs, tasks, stages, nodes, transitions, model_calls,
         /// interventions, rollouts, rollout_edges; views subtree_success,
-        /// selected, stage_coverage, proposals, budget.
+        /// selected, stage_progress, stage_coverage, proposals, budget.
         sql: String,
         /// table, csv or json.
         #[arg(long, default_value = "table")]
@@ -200,9 +201,21 @@ enum Command {
         #[command(subcommand)]
         command: ExportCommand,
     },
+    /// A static HTML report of a lake (Table 2, charts, task list, rollout trees
+    /// with each node's chat and replayed state) that opens from disk with no network.
+    Report {
+        #[arg(long, value_name = "DIR")]
+        lake: PathBuf,
+        /// Runs to show (default: every run of the lake).
+        #[arg(long = "run", value_name = "NAME")]
+        runs: Vec<String>,
+        /// The report's directory (created, or an earlier report replaced).
+        #[arg(long, value_name = "DIR")]
+        out: PathBuf,
+    },
     /// The whole job on an embedded default: the world checked, a plan over all
     /// seven scenarios collected by magma-gen, best-of-n and expert, the lake
-    /// checked and replayed, the metrics table, an SFT export.
+    /// checked and replayed, the metrics table, an SFT export, an HTML report.
     Demo {
         /// Where the demo writes its lake.
         #[arg(long, value_name = "DIR", default_value = "magma-demo-lake")]
@@ -213,6 +226,9 @@ enum Command {
         /// Tasks per scenario in the world check (step 1).
         #[arg(long, default_value_t = 4)]
         tasks: u64,
+        /// Where the demo writes its HTML report.
+        #[arg(long, value_name = "DIR", default_value = "magma-demo-report")]
+        report: PathBuf,
     },
 }
 
@@ -329,7 +345,23 @@ fn run(cli: Cli) -> Result<()> {
             println!("{}", serde_json::to_string_pretty(&spec.to_json())?);
             Ok(())
         }
-        Command::Demo { lake, out, tasks } => demo(&lake, &out, tasks),
+        Command::Demo { lake, out, tasks, report } => demo(&lake, &out, tasks, &report),
+        Command::Report { lake, runs, out } => {
+            let t0 = Instant::now();
+            let session = LakeSession::open(&lake, &SessionOptions::default())?;
+            let r = write_report(&session, &runs, &out)?;
+            println!(
+                "report of {} runs, {} tasks, {} nodes: {} files, {:.1} MB in {:.2} s",
+                r.runs,
+                r.tasks,
+                r.nodes,
+                r.files,
+                r.bytes as f64 / 1e6,
+                t0.elapsed().as_secs_f64()
+            );
+            println!("open {}", r.index.display());
+            Ok(())
+        }
         Command::Query { lake, sql, format, allow_write, memory_limit, threads } => {
             let format = Format::parse(&format)?;
             let mut opts = SessionOptions { threads, ..SessionOptions::default() };
@@ -493,29 +525,7 @@ fn run(cli: Cli) -> Result<()> {
                 });
                 println!("{}", serde_json::to_string_pretty(&v)?);
             } else {
-                println!(
-                    "node {} (task {}, stage {}, depth {}, origin {})",
-                    node,
-                    s.node.task,
-                    s.node.stage,
-                    s.node.depth,
-                    s.node.origin.name()
-                );
-                println!("state hash {} (matches the log)", s.replayed_hash);
-                println!("\nobservation:\n  {}", serde_json::to_string(&s.observation)?);
-                println!("\nhistory the policy saw ({} messages):", s.history.len());
-                for m in &s.history {
-                    let calls: Vec<String> =
-                        m.tool_calls.iter().map(|c| format!("{}({})", c.function.name, c.function.arguments)).collect();
-                    let first = m.content.lines().next().unwrap_or("");
-                    println!(
-                        "  [{}] {}{}",
-                        m.role,
-                        first,
-                        if calls.is_empty() { String::new() } else { format!(" -> {}", calls.join(", ")) }
-                    );
-                }
-                println!("\nPRIVILEGED (never shown to the policy):\n  {}", serde_json::to_string(&s.world.latent())?);
+                print!("{}", s.text());
             }
             Ok(())
         }
@@ -610,7 +620,7 @@ fn scenarios(json: bool, data: Option<&Path>) -> Result<()> {
     Ok(())
 }
 
-fn demo(lake_dir: &Path, out: &Path, tasks: u64) -> Result<()> {
+fn demo(lake_dir: &Path, out: &Path, tasks: u64, report: &Path) -> Result<()> {
     let plan = Plan::parse("demo.toml", DEMO_PLAN)?;
     let t0 = Instant::now();
     println!("1. the world: generated tasks of every scenario, played by the privileged expert and replayed\n");
@@ -741,6 +751,10 @@ fn demo(lake_dir: &Path, out: &Path, tasks: u64) -> Result<()> {
     });
     let origins: Vec<String> = by_origin.iter().map(|(o, n)| format!("{n} {o}")).collect();
     println!("   {} rows ({}) in {}", r.rows, origins.join(", "), out.display());
+
+    println!("\n6. report: the runs as a static HTML report (charts, task list, rollout trees)\n");
+    let r = write_report(&session, &names, report)?;
+    println!("   {} tasks, {} nodes, {} files in {}", r.tasks, r.nodes, r.files, report.display());
     println!("\ndone in {:.1} s\n", t0.elapsed().as_secs_f64());
 
     let shown = lake_dir.display();
@@ -748,6 +762,7 @@ fn demo(lake_dir: &Path, out: &Path, tasks: u64) -> Result<()> {
     println!("   {shown}/runs/RUN/log/*.mcap        the events, one channel per kind (open in Foxglove)");
     println!("   {shown}/tables/TABLE/run=RUN/      the Parquet tables (DataFusion, DuckDB, Polars, pyarrow, Spark)");
     println!("   {}/data/train-*.parquet   the SFT shards, with a dataset card in README.md", out.display());
+    println!("   {}           the HTML report (opens from disk, no network)", report.join("index.html").display());
     println!("\nnext:");
     println!(
         "   magma query --lake {shown} \"SELECT origin, COUNT(*) FROM selected WHERE run = '{run}' GROUP BY origin\""

@@ -1,13 +1,15 @@
 //! DataFusion over the lake: the session (tables with explicit schemas, the
 //! Hive partition `run`, declared sort orders, a memory limit with
 //! spilling), the views of `sql/` (subtree success, selection, coverage,
-//! budget, proposals), the paper's Table 2 (`metrics`) and the SFT export.
+//! budget, proposals), the paper's Table 2 (`metrics`), the SFT export and
+//! the HTML report (`report`).
 //! The only crate that knows DataFusion.
 
 pub mod error;
 pub mod export;
 pub mod format;
 pub mod metrics;
+pub mod report;
 pub mod session;
 pub mod views;
 

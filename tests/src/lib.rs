@@ -143,3 +143,27 @@ pub fn gen_checked(bin: &str, lake: &Path, run_name: &str, args: &[&str]) -> Vec
     assert!(r.stdout.contains("every state hash matches"), "{}", r.stdout);
     run_events(lake, run_name)
 }
+
+/// Debian's Chromium and its chromedriver, which `scripts/setup.sh`
+/// installs, or why they are missing.
+pub fn browser() -> Result<(std::path::PathBuf, std::path::PathBuf), String> {
+    let chromium = Path::new("/usr/bin/chromium");
+    let driver = Path::new("/usr/bin/chromedriver");
+    for p in [chromium, driver] {
+        if !p.exists() {
+            return Err(format!("no {}; run scripts/setup.sh (apt-get install chromium chromium-driver)", p.display()));
+        }
+    }
+    Ok((chromium.to_path_buf(), driver.to_path_buf()))
+}
+
+/// `browser`, or `None` after printing that `test` is skipped and why.
+pub fn browser_or_skip(test: &str) -> Option<(std::path::PathBuf, std::path::PathBuf)> {
+    match browser() {
+        Ok(b) => Some(b),
+        Err(why) => {
+            eprintln!("skipped: {test}: {why}");
+            None
+        }
+    }
+}

@@ -391,7 +391,7 @@ window.MAGMA = (function () {
       g.append(shape(n.origin, n.parent === null ? "#445" : succColor(n.succ)));
       const tip = sv("title", {});
       tip.textContent = "node " + n.id + " · " + n.origin + " · stage " + (n.stage + 1) + " · depth " + n.depth +
-        (n.edge ? "\n" + n.edge.action.shown : "") + "\nsucc " + (n.succ === null ? "-" : n.succ.toFixed(2)) + (n.rollouts !== null ? " over " + n.rollouts + " rollouts" : "");
+        (n.edge ? "\n" + n.edge.action : "") + "\nsucc " + (n.succ === null ? "-" : n.succ.toFixed(2)) + (n.rollouts !== null ? " over " + n.rollouts + " rollouts" : "");
       g.append(tip);
       const st = T.stageStart.get(n.id + "/" + n.stage);
       if (st) {
@@ -464,8 +464,8 @@ window.MAGMA = (function () {
       const fb = e.feedback;
       kids.push(el("h3", { text: "The step into this node" }));
       kids.push(dl([
-        ["action", el("code", { text: e.action.shown })],
-        ["raw output", e.raw && e.raw !== e.action.shown ? el("pre", { text: e.raw }) : null],
+        ["action", el("code", { text: e.action })],
+        ["raw output", e.raw && e.raw !== e.action ? el("pre", { text: e.raw }) : null],
         ["feedback", fb ? fb.status + " · " + fb.code + (fb.text ? " · " + fb.text : "") : "none"],
         ["valid", e.valid ? "yes" : "no"],
         ["failure class", e.failure_class || "none"],
@@ -479,7 +479,7 @@ window.MAGMA = (function () {
         kids.push(dl([["call", call.id], ["role", call.role], ["model", call.model], ["chat sent", call.messages + " messages"],
           ["latency", call.latency_ms ? call.latency_ms.toFixed(1) + " ms" : null],
           ["tokens", call.prompt_tokens !== null || call.completion_tokens !== null ? (call.prompt_tokens ?? "-") + " prompt, " + (call.completion_tokens ?? "-") + " completion" : null],
-          ["parse error", call.parse_error], ["response", call.response && call.response !== e.raw ? el("pre", { text: call.response }) : null]]));
+          ["parse error", call.parse_error], ["response", call.response ? el("pre", { text: call.response }) : "the raw output above"]]));
       }
     }
     for (const i of T.byLeaf.get(id) || []) {
@@ -495,7 +495,7 @@ window.MAGMA = (function () {
     if (n.children.length) {
       kids.push(el("h3", { text: "Branches from here (" + n.children.length + ")" }));
       kids.push(el("table", { class: "grid" }, el("tbody", {}, n.children.map((c) => el("tr", { class: "link", onclick: () => { location.hash = "#task/" + d.run + "/" + d.task + "/" + c.id; } },
-        el("td", {}, el("code", { text: c.edge ? c.edge.action.shown : "" })), el("td", { text: c.origin }),
+        el("td", {}, el("code", { text: c.edge ? c.edge.action : "" })), el("td", { text: c.origin }),
         el("td", { text: c.succ === null ? "-" : c.succ.toFixed(2) }), el("td", { text: c.selected || "" }))))));
     }
     const chat = chatAt(T, n);

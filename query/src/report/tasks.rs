@@ -181,23 +181,11 @@ pub fn task_index(session: &LakeSession, runs: &[String]) -> Result<Value> {
     Ok(json!({ "runs": runs, "columns": cols }))
 }
 
-fn action_json(a: &Action) -> Value {
-    match a {
-        Action::Turn { text, call } => json!({
-            "text": text,
-            "tool": call.as_ref().map(|c| c.name.clone()),
-            "arguments": call.as_ref().map(|c| magma_schemas::canonical_json(&Value::Object(c.arguments.clone()))),
-            "shown": a.render(),
-        }),
-        Action::Malformed { raw } => json!({ "malformed": raw, "shown": a.render() }),
-    }
-}
-
 fn edge_json(t: &Transition) -> Value {
     json!({
         "step": t.step,
         "raw": t.raw,
-        "action": action_json(&t.action),
+        "action": t.action.render(),
         "feedback": t.feedback,
         "valid": t.valid,
         "failure_class": t.failure_class,
@@ -211,8 +199,11 @@ fn edge_json(t: &Transition) -> Value {
 /// How much of a model's raw response a node's panel shows.
 const RESPONSE_SHOWN_MAX: usize = 8_000;
 
-fn call_json(c: &ModelCall) -> Value {
-    let mut response = c.response.clone();
+/// A model call as a node's panel shows it; `raw` is the output of the
+/// transition it chose, which the panel shows already (a stand-in's
+/// response is exactly that), so an equal response is not stored twice.
+fn call_json(c: &ModelCall, raw: Option<&str>) -> Value {
+    let mut response = if raw == Some(c.response.as_str()) { String::new() } else { c.response.clone() };
     if response.len() > RESPONSE_SHOWN_MAX {
         let mut end = RESPONSE_SHOWN_MAX;
         while !response.is_char_boundary(end) {
@@ -272,7 +263,7 @@ pub fn task_json(run: usize, path: &Path, task: u32, events: Vec<(u64, Event)>, 
                 "steps_budget": s.steps_budget,
                 "perturbations": s.perturbations,
             })),
-            Event::ModelCall(c) if c.task == task => calls.push(call_json(c)),
+            Event::ModelCall(c) if c.task == task => calls.push(c),
             Event::Intervention(i) if i.task == task => interventions.push(json!({
                 "id": i.intervention.to_string(),
                 "leaf": i.leaf.to_string(),
@@ -294,7 +285,11 @@ pub fn task_json(run: usize, path: &Path, task: u32, events: Vec<(u64, Event)>, 
             _ => {}
         }
     }
+    let calls: Vec<ModelCall> = calls.into_iter().cloned().collect();
     let log = TaskLog::from_events(path, task, events)?;
+    let raw_of: HashMap<u64, &str> =
+        log.transitions.values().filter_map(|t| Some((t.model_call?, t.raw.as_str()))).collect();
+    let calls: Vec<Value> = calls.iter().map(|c| call_json(c, raw_of.get(&c.call).copied())).collect();
 
     // Every node replayed once; the text of each made of the same parts
     // `magma replay state` prints.

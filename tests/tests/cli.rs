@@ -84,8 +84,18 @@ fn task_prints_a_replayable_spec() {
 fn demo_runs_the_whole_job_and_says_where_things_are() {
     let dir = std::env::temp_dir().join(format!("magma-demo-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
-    let (lake, out) = (dir.join("lake"), dir.join("sft"));
-    let args = ["demo", "--lake", lake.to_str().unwrap(), "--out", out.to_str().unwrap(), "--tasks", "2"];
+    let (lake, out, report) = (dir.join("lake"), dir.join("sft"), dir.join("report"));
+    let args = [
+        "demo",
+        "--lake",
+        lake.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--report",
+        report.to_str().unwrap(),
+        "--tasks",
+        "2",
+    ];
     let r = run(BIN, &args);
     assert_eq!(r.code, 0, "{r:?}");
     for needle in [
@@ -106,6 +116,8 @@ fn demo_runs_the_whole_job_and_says_where_things_are() {
     }
     assert!(!r.stdout.contains("MISMATCH"));
     assert!(out.join("data/train-00000-of-00001.parquet").exists() && out.join("README.md").exists());
+    let index = report.join("index.html");
+    assert!(index.exists() && r.stdout.contains(&index.display().to_string()), "the demo says where its report is");
     // A second demo on the same lake finds every run committed: same files.
     let before = (digests(&lake), digests(&out));
     let again = run(BIN, &args);

@@ -100,12 +100,20 @@ window.MAGMA = (function () {
     } else {
       $("table2").replaceChildren(el("p", { class: "note", text: "No runs." }));
     }
-    const paper = o.paper.map((p) => el("div", {},
-      el("h3", { text: "Run " + p.run + " beside the paper's " + p.collector + " column (" + o.paper_plan + ")" }),
-      el("p", { class: "note", text: "The paper's numbers are means over four generation runs (its Table 2, line " + p.line + " of the paper's text); ours are this one run." }),
-      el("table", { class: "grid paper-table" },
-        el("thead", {}, el("tr", {}, el("th", { text: "" }), el("th", { text: "ours (" + p.run + ")" }), el("th", { text: "paper" }))),
-        el("tbody", {}, p.rows.map(([label, ours, theirs]) => el("tr", {}, el("td", { text: label }), el("td", { text: ours }), el("td", { class: "paper", text: theirs })))))));
+    // One table: a pair of columns (ours, the paper's) per run of the paper's plan.
+    const labels = [];
+    for (const p of o.paper) for (const [label] of p.rows) if (!labels.includes(label)) labels.push(label);
+    const cellOf = (p, label, k) => { const r = p.rows.find((x) => x[0] === label); return r ? r[k] : "-"; };
+    const paper = o.paper.length === 0 ? [] : [
+      el("h3", { text: "Beside the paper's Table 2 (runs of the " + o.paper_plan + " plan)" }),
+      el("p", { class: "note", text: "The paper's numbers (line " + o.paper[0].line + " of its text) are means over four generation runs; ours are one run each. 20B calls: the coach and the large stand-in policy; 4B: the small one." }),
+      el("table", { class: "grid", id: "paper-table" },
+        el("thead", {},
+          el("tr", {}, el("th", { text: "" }), o.paper.map((p) => el("th", { colspan: 2, text: p.run + " (" + p.collector + ")" }))),
+          el("tr", {}, el("th", { text: "" }), o.paper.map(() => [el("th", { text: "ours" }), el("th", { text: "paper" })]))),
+        el("tbody", {}, labels.map((label) => el("tr", {}, el("td", { text: label }),
+          o.paper.map((p) => [el("td", { text: cellOf(p, label, 1) }), el("td", { class: "paper", text: cellOf(p, label, 2) })]))))),
+    ];
     $("paper").replaceChildren(...paper);
   }
 

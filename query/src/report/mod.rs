@@ -139,7 +139,8 @@ pub fn write_report(session: &LakeSession, runs: &[String], out: &Path) -> Resul
 
     let mut files = 0u64;
     let mut bytes = 0u64;
-    for (path, text) in ASSETS {
+    // The page last: a report cut short has no index.html to open.
+    for (path, text) in ASSETS.iter().filter(|(p, _)| *p != "index.html") {
         let p = out.join(path);
         if let Some(dir) = p.parent() {
             std::fs::create_dir_all(dir).map_err(|e| io(dir, e))?;
@@ -187,6 +188,9 @@ pub fn write_report(session: &LakeSession, runs: &[String], out: &Path) -> Resul
     overview["totals"] = serde_json::json!({ "tasks": n_tasks, "nodes": n_nodes });
     bytes += write_script(&out.join("data/tasks.js"), "tasks", &index)?;
     bytes += write_script(&out.join("data/overview.js"), "overview", &overview)?;
-    files += 2;
+    let (page, html) = ASSETS[0];
+    std::fs::write(out.join(page), html).map_err(|e| io(&out.join(page), e))?;
+    files += 3;
+    bytes += html.len() as u64;
     Ok(Summary { index: out.join("index.html"), runs: chosen.len(), tasks: n_tasks, nodes: n_nodes, files, bytes })
 }

@@ -188,7 +188,8 @@ pub fn state_text_head(node: &Node, replayed_hash: &str, observation: &Observati
 /// One message of the history in the replayed state's text: its role, its
 /// first line, and its tool calls.
 pub fn history_line(m: &ChatMessage) -> String {
-    let calls: Vec<String> = m.tool_calls.iter().map(|c| format!("{}({})", c.function.name, c.function.arguments)).collect();
+    let calls: Vec<String> =
+        m.tool_calls.iter().map(|c| format!("{}({})", c.function.name, c.function.arguments)).collect();
     let first = m.content.lines().next().unwrap_or("");
     let calls = if calls.is_empty() { String::new() } else { format!(" -> {}", calls.join(", ")) };
     format!("  [{}] {first}{calls}\n", m.role)
@@ -237,7 +238,10 @@ pub struct Visit<'a> {
 /// every branch point), so a task of n nodes costs n transitions, not the
 /// sum of their depths. `visit` sees every node once, parents before
 /// children; an error it returns stops the walk.
-pub fn walk<E>(log: &TaskLog, mut visit: impl FnMut(Visit<'_>) -> std::result::Result<(), E>) -> std::result::Result<(), E> {
+pub fn walk<E>(
+    log: &TaskLog,
+    mut visit: impl FnMut(Visit<'_>) -> std::result::Result<(), E>,
+) -> std::result::Result<(), E> {
     let mut children: BTreeMap<u64, Vec<&Transition>> = BTreeMap::new();
     for t in log.transitions.values() {
         children.entry(t.node).or_default().push(t);

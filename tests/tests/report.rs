@@ -37,7 +37,18 @@ fn fixture() -> &'static Fixture {
             assert_eq!(r.code, 0, "{r:?}");
         };
         collect(&["--run", "mg", "--collector", "magma-gen", "--branching", "2", "--tasks", "14", "--seed", "3"]);
-        collect(&["--run", "bn", "--collector", "best-of-n", "--policy", "noisy-oracle:large", "--tasks", "7", "--seed", "3"]);
+        collect(&[
+            "--run",
+            "bn",
+            "--collector",
+            "best-of-n",
+            "--policy",
+            "noisy-oracle:large",
+            "--tasks",
+            "7",
+            "--seed",
+            "3",
+        ]);
         collect(&["--run", "nr", "--collector", "no-reexec", "--tasks", "7", "--seed", "3"]);
         // A served policy (a stub on loopback) reports latency and tokens.
         let stub = Stub::start(|i, _| {
@@ -56,7 +67,18 @@ fn fixture() -> &'static Fixture {
         let r = run(
             BIN,
             &[
-                "report", "--lake", l, "--run", "mg", "--run", "bn", "--run", "nr", "--run", "sv", "--out",
+                "report",
+                "--lake",
+                l,
+                "--run",
+                "mg",
+                "--run",
+                "bn",
+                "--run",
+                "nr",
+                "--run",
+                "sv",
+                "--out",
                 report.to_str().unwrap(),
             ],
         );
@@ -279,13 +301,17 @@ fn the_report_opens_in_chromium_with_charts_trees_and_each_nodes_chat_and_replay
     }
 
     // The task list leads to the tree of mg's largest task.
-    let big = one(&f.lake, "SELECT task, COUNT(*) AS n FROM nodes WHERE run = 'mg' GROUP BY task ORDER BY n DESC, task LIMIT 1");
+    let big = one(
+        &f.lake,
+        "SELECT task, COUNT(*) AS n FROM nodes WHERE run = 'mg' GROUP BY task ORDER BY n DESC, task LIMIT 1",
+    );
     let (task, nodes) = (big["task"].as_u64().unwrap(), big["n"].as_u64().unwrap());
     assert!(nodes > 20, "{nodes}");
     d.click("#nav-tasks");
     d.wait("return document.querySelectorAll('#task-table tbody tr').length === 31", 10, "31 rows in the task list");
     d.click(&format!("#task-table tr[data-run='0'][data-task='{task}']"));
-    let drawn = d.wait("const n = document.querySelectorAll('#tree .node').length; return n > 0 ? n : null;", 30, "tree");
+    let drawn =
+        d.wait("const n = document.querySelectorAll('#tree .node').length; return n > 0 ? n : null;", 30, "tree");
     assert_eq!(drawn, json!(nodes), "the tree draws every node of the nodes table");
     let validated = d.script("return document.querySelectorAll('#tree .edge.validated').length").as_u64().unwrap();
     let selected = one(
@@ -303,19 +329,19 @@ fn the_report_opens_in_chromium_with_charts_trees_and_each_nodes_chat_and_replay
         ),
     );
     let node = call["node"].as_u64().unwrap();
-    let last = one(&f.lake, &format!("SELECT content FROM chat_messages WHERE run = 'mg' AND message = {}", call["last"]));
+    let last =
+        one(&f.lake, &format!("SELECT content FROM chat_messages WHERE run = 'mg' AND message = {}", call["last"]));
     d.click(&format!("#tree .node[data-id='{node}']"));
-    let shown = d.wait("const m = document.querySelectorAll('#chat .msg'); return m.length > 0 ? m.length : null;", 10, "chat");
+    let shown =
+        d.wait("const m = document.querySelectorAll('#chat .msg'); return m.length > 0 ? m.length : null;", 10, "chat");
     assert_eq!(shown, call["n"], "the chat has the messages the policy call named");
     let first_role = d.script("return document.querySelector('#chat .msg .role').textContent");
     assert_eq!(first_role, json!("0 · system"));
     let last_shown = d.script("const m = [...document.querySelectorAll('#chat .msg')].pop(); const c = m.querySelector('.content'); return c ? c.textContent : '';");
     assert_eq!(last_shown, last["content"]);
     let state = d.script("return document.querySelector('#replayed-state').textContent");
-    let r = run(
-        BIN,
-        &["replay", "state", "--lake", f.lake.to_str().unwrap(), "--run", "mg", "--node", &node.to_string()],
-    );
+    let r =
+        run(BIN, &["replay", "state", "--lake", f.lake.to_str().unwrap(), "--run", "mg", "--node", &node.to_string()]);
     assert_eq!(r.code, 0, "{r:?}");
     assert_eq!(state.as_str().unwrap(), r.stdout, "the panel shows what `magma replay state` prints");
     if std::env::var_os("MAGMA_REPORT_SCREENSHOTS").is_some() {
@@ -411,7 +437,24 @@ fn a_report_repeats_byte_for_byte_and_replaces_only_an_earlier_report() {
     let again = scratch("report", "again");
     for _ in 0..2 {
         // The second run replaces the first report in place.
-        let r = run(BIN, &["report", "--lake", l, "--run", "mg", "--run", "bn", "--run", "nr", "--run", "sv", "--out", again.to_str().unwrap()]);
+        let r = run(
+            BIN,
+            &[
+                "report",
+                "--lake",
+                l,
+                "--run",
+                "mg",
+                "--run",
+                "bn",
+                "--run",
+                "nr",
+                "--run",
+                "sv",
+                "--out",
+                again.to_str().unwrap(),
+            ],
+        );
         assert_eq!(r.code, 0, "{r:?}");
     }
     assert_eq!(digests(&f.report), digests(&again), "two reports of one lake differ");

@@ -12,7 +12,11 @@ use crate::error::{Error, Result};
 
 fn column(batch: &RecordBatch, name: &str, to: &DataType) -> Result<ArrayRef> {
     let c = batch.column_by_name(name).ok_or_else(|| Error::Query(format!("report: result has no column {name}")))?;
-    if c.data_type() == to { Ok(Arc::clone(c)) } else { cast(c, to).map_err(|e| Error::Query(format!("report: column {name}: {e}"))) }
+    if c.data_type() == to {
+        Ok(Arc::clone(c))
+    } else {
+        cast(c, to).map_err(|e| Error::Query(format!("report: column {name}: {e}")))
+    }
 }
 
 /// Column `name` as optional 64-bit integers.

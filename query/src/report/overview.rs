@@ -135,8 +135,9 @@ pub fn overview(session: &LakeSession, runs: &[RunInfo], filter: &str) -> Result
     for r in session.query_all(&queries) {
         results.push(crate::metrics::json_rows(r?)?);
     }
-    let [coverage_scenario, coverage_stage, stops, failures, latency, budget, depth, coverage]: [Vec<Map<String, Value>>;
-        8] = results.try_into().expect("eight queries");
+    let [coverage_scenario, coverage_stage, stops, failures, latency, budget, depth, coverage]: [Vec<
+        Map<String, Value>,
+    >; 8] = results.try_into().expect("eight queries");
 
     // Served models report latency and tokens; the stand-ins neither.
     let mut tokens: BTreeMap<(String, String, String), (Value, Value)> = BTreeMap::new();
@@ -153,7 +154,10 @@ pub fn overview(session: &LakeSession, runs: &[RunInfo], filter: &str) -> Result
                 }
                 tokens.insert(
                     (text(r, "run"), text(r, "role"), text(r, "model")),
-                    (r.get("prompt_tokens").cloned().unwrap_or(Value::Null), r.get("completion_tokens").cloned().unwrap_or(Value::Null)),
+                    (
+                        r.get("prompt_tokens").cloned().unwrap_or(Value::Null),
+                        r.get("completion_tokens").cloned().unwrap_or(Value::Null),
+                    ),
                 );
             }
             "transitions" => o.transitions = value,

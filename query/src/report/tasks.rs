@@ -57,7 +57,8 @@ pub fn lookups(session: &LakeSession, runs: &[String]) -> Result<Lookups> {
          {}",
         run_filter("s.run", runs)
     );
-    let selected = format!("SELECT run, task, node, child, origin, source, intervention, label_action FROM selected {filter}");
+    let selected =
+        format!("SELECT run, task, node, child, origin, source, intervention, label_action FROM selected {filter}");
     let mut results = session.query_all(&[edges, selected]).into_iter();
     let (_, batches) = results.next().expect("two results")?;
     for b in &batches {
@@ -65,7 +66,8 @@ pub fn lookups(session: &LakeSession, runs: &[String]) -> Result<Lookups> {
             (strings(b, "run")?, ints(b, "child")?, floats(b, "succ")?, ints(b, "rollouts")?, ints(b, "successes")?);
         for i in 0..b.num_rows() {
             let Some(&r) = run[i].as_deref().and_then(|r| index.get(r)) else { continue };
-            let stats = EdgeStats { succ: succ[i], rollouts: rollouts[i].unwrap_or(0), successes: successes[i].unwrap_or(0) };
+            let stats =
+                EdgeStats { succ: succ[i], rollouts: rollouts[i].unwrap_or(0), successes: successes[i].unwrap_or(0) };
             out.edges.insert((r, id(child[i])), stats);
         }
     }
@@ -160,8 +162,18 @@ pub fn task_index(session: &LakeSession, runs: &[String]) -> Result<Value> {
             );
         }
     }
-    const FIELDS: [&str; 10] =
-        ["scenario", "block", "seed", "stages", "reached", "completed", "nodes", "interventions", "positives", "labels"];
+    const FIELDS: [&str; 10] = [
+        "scenario",
+        "block",
+        "seed",
+        "stages",
+        "reached",
+        "completed",
+        "nodes",
+        "interventions",
+        "positives",
+        "labels",
+    ];
     let mut columns: Vec<Vec<Value>> = vec![Vec::with_capacity(rows.len()); FIELDS.len()];
     let mut run_col = Vec::with_capacity(rows.len());
     let mut task_col = Vec::with_capacity(rows.len());
@@ -238,7 +250,13 @@ struct StateParts {
 
 /// One task's data for the report (the value its file registers) and its
 /// node count.
-pub fn task_json(run: usize, path: &Path, task: u32, events: Vec<(u64, Event)>, look: &Lookups) -> Result<(Value, u64)> {
+pub fn task_json(
+    run: usize,
+    path: &Path,
+    task: u32,
+    events: Vec<(u64, Event)>,
+    look: &Lookups,
+) -> Result<(Value, u64)> {
     let mut header = Value::Null;
     let mut stages = Vec::new();
     let mut calls = Vec::new();

@@ -1,5 +1,6 @@
 //! `magma metrics`: the paper's Table 2 (collection resources and data
-//! yield) for chosen runs side by side, computed from the views.
+//! yield) for chosen runs side by side, computed from the views, with the
+//! transitions spent per positive example.
 
 use std::collections::BTreeMap;
 
@@ -126,6 +127,18 @@ pub fn table2(session: &LakeSession, runs: &[String]) -> Result<Table2> {
     out.push(("stages reached".into(), reached));
     out.push(("stages completed".into(), completed));
     out.push(("positive examples".into(), positives.iter().map(i64::to_string).collect()));
+    out.push((
+        "transitions per positive".into(),
+        (0..n)
+            .map(|i| {
+                if positives[i] == 0 {
+                    "-".to_string()
+                } else {
+                    format!("{:.2}", transitions[i] as f64 / positives[i] as f64)
+                }
+            })
+            .collect(),
+    ));
     let share = |i: usize, ks: &[usize]| {
         let p: i64 = ks.iter().map(|&k| proposed[i][k]).sum();
         let v: i64 = ks.iter().map(|&k| validated[i][k]).sum();

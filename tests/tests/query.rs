@@ -131,6 +131,7 @@ fn metrics_prints_table_2_for_the_chosen_runs() {
         "simulator transitions",
         "stage coverage",
         "positive examples",
+        "transitions per positive",
         "coach proposals validated",
     ] {
         assert!(r.stdout.contains(row), "no row {row:?}:\n{}", r.stdout);

@@ -293,6 +293,13 @@ fn the_report_opens_in_chromium_with_charts_trees_and_each_nodes_chat_and_replay
          return row.cells[1].textContent;",
     );
     assert_eq!(cell, json!(positives["value"].to_string()));
+    let per = d.script(
+        "const row = [...document.querySelectorAll('#table2-table tbody tr')].find(r => r.cells[0].textContent === 'transitions per positive');
+         return row.cells[1].textContent;",
+    );
+    let transitions = one(&f.lake, "SELECT value FROM budget WHERE run = 'mg' AND resource = 'transitions'");
+    let want = transitions["value"].as_f64().unwrap() / positives["value"].as_f64().unwrap();
+    assert_eq!(per, json!(format!("{want:.2}")));
     if std::env::var_os("MAGMA_REPORT_SCREENSHOTS").is_some() {
         // Tall enough for the table and the charts.
         d.call("POST", "/window/rect", Some(json!({ "width": 1500, "height": 2300 })));

@@ -150,7 +150,8 @@ pub fn task_index(session: &LakeSession, runs: &[String]) -> Result<Value> {
                 [
                     json!(scenario[i]),
                     json!(block[i]),
-                    json!(seed[i].map(|s| s.to_string())),
+                    // The table stores the u64 seed's bits as BIGINT.
+                    json!(seed[i].map(|s| (s as u64).to_string())),
                     json!(stages[i]),
                     json!(reached[i]),
                     json!(completed[i]),

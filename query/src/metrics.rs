@@ -1,5 +1,6 @@
 //! `magma metrics`: the paper's Table 2 (collection resources and data
-//! yield) for chosen runs side by side, computed from the views.
+//! yield) for chosen runs side by side, computed from the views, with the
+//! transitions spent per positive example.
 
 use std::collections::BTreeMap;
 
@@ -17,7 +18,7 @@ pub fn rows(session: &LakeSession, sql: &str) -> Result<Vec<Map<String, Value>>>
     json_rows(session.query(sql, false)?)
 }
 
-fn json_rows((schema, batches): (SchemaRef, Vec<RecordBatch>)) -> Result<Vec<Map<String, Value>>> {
+pub(crate) fn json_rows((schema, batches): (SchemaRef, Vec<RecordBatch>)) -> Result<Vec<Map<String, Value>>> {
     let text = render(&schema, &batches, Format::Json)?;
     let v: Vec<Value> = serde_json::from_str(&text).map_err(|e| Error::Usage(format!("result JSON: {e}")))?;
     Ok(v.into_iter().filter_map(|r| if let Value::Object(m) = r { Some(m) } else { None }).collect())

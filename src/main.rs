@@ -245,10 +245,23 @@ enum LakeCommand {
         #[arg(long)]
         run: String,
     },
-    /// Validate a lake: versions, every file readable, MCAP and Parquet agreeing.
+    /// Validate a lake: versions, every committed file's hashes, every file readable, MCAP and
+    /// Parquet agreeing; files no commit names are listed as stray (readers never see them).
     Check {
         #[arg(long, value_name = "DIR")]
         lake: PathBuf,
+        /// Also repair: remove stray files, rebuild damaged Parquet files from their batch's MCAP
+        /// log where the log is intact, finish interrupted drops (runs being written are skipped).
+        #[arg(long)]
+        repair: bool,
+    },
+    /// Remove a run and all its files; it leaves every reader's view at once. Refused while a
+    /// writer holds the run.
+    DropRun {
+        #[arg(long, value_name = "DIR")]
+        lake: PathBuf,
+        #[arg(long)]
+        run: String,
     },
 }
 
@@ -456,25 +469,15 @@ fn run(cli: Cli) -> Result<()> {
             }
             Ok(())
         }
-        Command::Lake { command: LakeCommand::Check { lake } } => {
+        Command::Lake { command: LakeCommand::Check { lake, repair } } => lake_check(&lake, repair),
+        Command::Lake { command: LakeCommand::DropRun { lake, run } } => {
             let lake = Lake::open(&lake)?;
-            let r = check(&lake)?;
-            println!("{} runs, {} batches, {} files", r.runs, r.batches, r.files);
-            for (t, n) in &r.rows {
-                println!("  {t:<14} {n:>10} rows");
+            let d = lake.drop_run(&run)?;
+            if d.finished_earlier {
+                println!("run {run}: finished an interrupted drop ({} files removed)", d.files);
+            } else {
+                println!("run {run}: dropped ({} batches, {} files removed)", d.batches, d.files);
             }
-            for (p, n) in &r.uncommitted {
-                println!(
-                    "  uncommitted: {p} ({n} events recoverable by a linear scan; `gen --resume` re-runs the batch)"
-                );
-            }
-            if !r.problems.is_empty() {
-                for p in &r.problems[1..] {
-                    println!("  problem: {p}");
-                }
-                bail!("{} problem(s); first: {}", r.problems.len(), r.problems[0]);
-            }
-            println!("ok: MCAP and Parquet agree on every count");
             Ok(())
         }
         Command::Replay { command: ReplayCommand::State { lake, run, node, json } } => {
@@ -891,5 +894,61 @@ fn eval(
         );
     }
     println!("  scores in {}; {:.2} s", lake.run_dir(&run).join("eval.json").display(), t0.elapsed().as_secs_f64());
+    Ok(())
+}
+
+/// `magma lake check [--repair]`: counts, stray and in-progress files, and
+/// the problems, the first as the error line.
+fn lake_check(dir: &Path, repair: bool) -> Result<()> {
+    let lake = Lake::open(dir)?;
+    if repair {
+        let r = magma_ingest::check::repair(&lake)?;
+        for p in &r.removed {
+            println!("  repair: removed stray {}", lake.rel(p));
+        }
+        for (p, identical) in &r.rebuilt {
+            let how = if *identical { "byte-identical to the committed file" } else { "commit record updated" };
+            println!("  repair: rebuilt {p} from its MCAP log ({how})");
+        }
+        for run in &r.dropped {
+            println!("  repair: finished the drop of run {run}");
+        }
+        for run in &r.busy {
+            println!("  repair: skipped run {run}: a writer holds it");
+        }
+        for (p, why) in &r.unrepaired {
+            println!("  repair: cannot repair {p}: {why}");
+        }
+    }
+    let r = check(&lake)?;
+    println!("{} runs, {} batches, {} files", r.runs, r.batches, r.files);
+    for (t, n) in &r.rows {
+        println!("  {t:<14} {n:>10} rows");
+    }
+    for (run, h, n) in &r.in_progress {
+        println!(
+            "  in progress: run {run} is being written by pid {} (`magma {}`), {n} uncommitted files",
+            h.pid, h.what
+        );
+    }
+    for (p, what) in &r.stray {
+        println!("  stray: {p} ({what})");
+    }
+    if !r.stray.is_empty() {
+        println!("  {} stray files; readers ignore them; {}", r.stray.len(), r.stray_hint(&lake));
+    }
+    for run in &r.half_dropped {
+        println!(
+            "  half dropped: run {run}; `magma lake drop-run --lake {} --run {run}` finishes it",
+            lake.root().display()
+        );
+    }
+    if !r.problems.is_empty() {
+        for p in &r.problems[1..] {
+            println!("  problem: {p}");
+        }
+        bail!("{} problem(s); first: {}", r.problems.len(), r.problems[0]);
+    }
+    println!("ok: every committed file matches its hashes; MCAP and Parquet agree on every count");
     Ok(())
 }

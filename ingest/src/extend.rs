@@ -161,6 +161,7 @@ pub fn extend(lake: &Lake, run: &str, from: &[u64], branching: Option<u32>) -> R
     let nodes: Vec<u64> = from.iter().copied().collect::<BTreeSet<u64>>().into_iter().collect();
     let (batch, marker) = extension_batch(&nodes, b);
     let mut out = Extended { batch: batch.clone(), ..Extended::default() };
+    let lock = lake.lock_writer(run, "gen --extend")?;
     if lake.commits(run)?.iter().any(|c| c.batch == batch) {
         out.already = true;
         return Ok(out);
@@ -189,7 +190,7 @@ pub fn extend(lake: &Lake, run: &str, from: &[u64], branching: Option<u32>) -> R
         logs.insert(task, log);
     }
     let reexecute = !matches!(collector.as_str(), "no-reexec" | "autotraj");
-    lake.sweep(run)?;
+    lake.sweep(run, &lock)?;
     let mut w = BatchWriter::begin(lake, run, &batch, by_task.keys().copied().collect())?;
     for (task, ns) in &by_task {
         let Logged { log, used, stage_starts } = &logs[task];

@@ -225,10 +225,12 @@ pub fn run_collection(
     let simuser = parse_simuser(&cfg.simuser)?;
     let config = cfg.to_json();
     let mut report = GenReport::default();
+    // One writer per run, from here to the last commit.
+    let lock = lake.lock_writer(&cfg.run, if resume { "gen --resume" } else { "gen" })?;
     if lake.has_run(&cfg.run) {
         if !resume {
             return Err(Error::Usage(format!(
-                "run {:?} already exists in {}; pass --resume to finish it",
+                "run {:?} already exists in {} and no process is writing it; `--resume` with the same flags finishes it, `magma lake drop-run` removes it",
                 cfg.run,
                 lake.root().display()
             )));
@@ -241,10 +243,10 @@ pub fn run_collection(
                 magma_schemas::canonical_json(&stored)
             )));
         }
-        report.files_swept = lake.sweep(&cfg.run)?.len();
+        report.files_swept = lake.sweep(&cfg.run, &lock)?.len();
     } else {
         lake.write_run_config(&cfg.run, &config)?;
-        lake.sweep(&cfg.run)?;
+        lake.sweep(&cfg.run, &lock)?;
     }
     let committed: std::collections::BTreeSet<String> = lake.commits(&cfg.run)?.into_iter().map(|c| c.batch).collect();
     let tasks = cfg.plan.tasks();

@@ -1,24 +1,37 @@
-//! The lake's layout on disk and its commit protocol.
+//! The lake's layout on disk, its commit protocol, the writer lock and
+//! the committed snapshot readers see.
 //!
 //! ```text
 //! LAKE/lake.json                        format versions
 //! LAKE/runs/RUN/run.json                config, seeds, versions
+//! LAKE/runs/RUN/writer.lock             the run's one-writer lock (empty when free)
 //! LAKE/runs/RUN/log/BATCH.mcap          the events (source of truth)
 //! LAKE/runs/RUN/commits/BATCH.json      commit records
+//! LAKE/runs/RUN/staging/BATCH/          a batch being written (never read)
 //! LAKE/tables/TABLE/run=RUN/BATCH.parquet
 //! ```
 //!
-//! A batch's files are written under a `.tmp-` name, synced, and renamed into
-//! place; the batch becomes visible when its commit record is renamed into
-//! `commits/`. Anything without a commit record is garbage from a killed run
-//! and is removed by `Lake::sweep` before a resume.
+//! A batch's files are written and synced under `staging/`, outside every
+//! directory a reader lists, then renamed into place; the batch becomes
+//! visible when its commit record is renamed into `commits/`. Readers read
+//! exactly the files commit records name (`Lake::snapshot`), after checking
+//! each is there with its recorded size; a commit record holds the blake3 of
+//! each file and, for Parquet, of each segment (column chunk, and the
+//! footer with the page indexes), so that readers verify the bytes they
+//! read. Anything no commit names is stray: a batch in progress, or one a
+//! kill interrupted; `Lake::sweep` removes it under the writer lock.
+//!
+//! One writer per run: `gen`, `--resume`, `--extend`, `lake rebuild`,
+//! `lake check --repair` and `lake drop-run` take an OS lock (`flock`) on
+//! `writer.lock`; the kernel releases it when the process dies.
 
+use std::collections::BTreeSet;
 use std::fs;
-use std::io::Write;
-use std::path::{Path, PathBuf};
+use std::io::{Read, Seek, Write};
+use std::path::{Component, Path, PathBuf};
 
 use magma_schemas::FORMAT_VERSION;
-use magma_schemas::events::EVENTS_VERSION;
+use magma_schemas::events::{EVENTS_VERSION, EventKind};
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
@@ -26,6 +39,14 @@ use crate::error::{Error, IoContext, Result};
 
 pub const LAKE_FILE: &str = "lake.json";
 pub const TMP_PREFIX: &str = ".tmp-";
+/// The run's lock file, in its folder.
+pub const LOCK_FILE: &str = "writer.lock";
+/// The folder of a run being dropped (`runs/.drop-RUN`): out of every
+/// reader's view, its table files not yet deleted.
+pub const DROP_PREFIX: &str = ".drop-";
+/// Hex digits kept of a segment's blake3: 64 bits, against accidental
+/// damage (the whole file's 256-bit hash is beside them).
+pub const SEGMENT_HASH_HEX: usize = 16;
 
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub struct LakeManifest {
@@ -40,6 +61,12 @@ impl LakeManifest {
     }
 }
 
+/// A byte range of a committed file and its hash: the range ends at `.0`
+/// and starts where the previous one ended (the first at 0); `.1` is the
+/// first `SEGMENT_HASH_HEX` hex digits of the range's blake3.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Segment(pub u64, pub String);
+
 /// One file a commit makes visible.
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub struct CommitFile {
@@ -48,7 +75,13 @@ pub struct CommitFile {
     /// Messages (MCAP) or rows (Parquet).
     pub records: u64,
     pub bytes: u64,
+    /// blake3 of the whole file.
     pub blake3: String,
+    /// Parquet: the file cut at every column chunk's bounds (the last
+    /// segment holds the page indexes and the footer), each with its hash,
+    /// so a reader verifies what it reads without hashing the whole file.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub segments: Vec<Segment>,
 }
 
 /// The record that makes a batch visible.
@@ -65,7 +98,8 @@ pub struct Lake {
     root: PathBuf,
 }
 
-/// Writes `bytes` to `path` through a synced temporary file and a rename.
+/// Writes `bytes` to `path` through a synced temporary file and a rename,
+/// then syncs the directory so the rename survives a power loss.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     let dir = path.parent().expect("lake paths have a parent");
     fs::create_dir_all(dir).at(dir)?;
@@ -76,12 +110,85 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     f.sync_all().at(&tmp)?;
     drop(f);
     fs::rename(&tmp, path).at(path)?;
-    Ok(())
+    sync_dir(dir)
+}
+
+/// Makes the entries of `dir` (renames into it) durable.
+pub fn sync_dir(dir: &Path) -> Result<()> {
+    fs::File::open(dir).and_then(|d| d.sync_all()).at(dir)
 }
 
 pub fn file_digest(path: &Path) -> Result<(u64, String)> {
     let bytes = fs::read(path).at(path)?;
-    Ok((bytes.len() as u64, blake3::hash(&bytes).to_hex().to_string()))
+    Ok((bytes.len() as u64, digest(&bytes)))
+}
+
+/// blake3 of `bytes`, in hex.
+pub fn digest(bytes: &[u8]) -> String {
+    blake3::hash(bytes).to_hex().to_string()
+}
+
+/// The short hash a segment records.
+pub fn segment_digest(bytes: &[u8]) -> String {
+    blake3::hash(bytes).to_hex()[..SEGMENT_HASH_HEX].to_string()
+}
+
+/// `bytes` cut at `bounds` (offsets inside it, any order), each piece with
+/// its hash.
+pub fn segments_of(bytes: &[u8], bounds: impl IntoIterator<Item = u64>) -> Vec<Segment> {
+    let len = bytes.len() as u64;
+    let mut ends: BTreeSet<u64> = bounds.into_iter().filter(|&b| b > 0 && b < len).collect();
+    ends.insert(len);
+    let mut start = 0u64;
+    let mut out = Vec::with_capacity(ends.len());
+    for end in ends {
+        out.push(Segment(end, segment_digest(&bytes[start as usize..end as usize])));
+        start = end;
+    }
+    out
+}
+
+impl CommitFile {
+    /// The file's segments as (start, end, hash).
+    pub fn ranges(&self) -> impl Iterator<Item = (u64, u64, &str)> {
+        let starts = std::iter::once(0).chain(self.segments.iter().map(|s| s.0));
+        starts.zip(&self.segments).map(|(start, s)| (start, s.0, s.1.as_str()))
+    }
+
+    /// Checks `bytes` (the whole file) against the record: size, hash and
+    /// every segment. The first difference, as a message.
+    pub fn verify(&self, bytes: &[u8]) -> std::result::Result<(), String> {
+        if bytes.len() as u64 != self.bytes {
+            return Err(format!("{} bytes where its commit recorded {}", bytes.len(), self.bytes));
+        }
+        if digest(bytes) != self.blake3 {
+            let bad: Vec<String> = self
+                .ranges()
+                .filter(|(a, b, h)| segment_digest(&bytes[*a as usize..*b as usize]) != *h)
+                .map(|(a, b, _)| format!("{a}..{b}"))
+                .collect();
+            return Err(if bad.is_empty() {
+                "contents differ from the blake3 its commit recorded".to_string()
+            } else {
+                format!("contents differ from the blake3 its commit recorded (bytes {})", bad.join(", "))
+            });
+        }
+        if let Some((a, b, _)) = self.ranges().find(|(a, b, h)| segment_digest(&bytes[*a as usize..*b as usize]) != *h)
+        {
+            return Err(format!("bytes {a}..{b} differ from the segment hash its commit recorded"));
+        }
+        Ok(())
+    }
+
+    pub fn is_parquet(&self) -> bool {
+        self.path.ends_with(".parquet")
+    }
+
+    /// The table a Parquet file belongs to (`tables/TABLE/run=RUN/...`).
+    pub fn table(&self) -> Option<EventKind> {
+        let mut parts = self.path.split('/');
+        (parts.next() == Some("tables")).then(|| parts.next().and_then(EventKind::from_table)).flatten()
+    }
 }
 
 fn check_name(kind: &str, name: &str) -> Result<()> {
@@ -95,22 +202,156 @@ fn check_name(kind: &str, name: &str) -> Result<()> {
     }
 }
 
+/// The process that holds (or last held) a run's writer lock, from the
+/// lock file.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Holder {
+    pub pid: u32,
+    /// The command it runs (`gen`, `lake rebuild`, ...).
+    pub what: String,
+}
+
+impl Holder {
+    fn parse(text: &str) -> Option<Holder> {
+        let (pid, what) = text.trim().split_once(' ').unwrap_or((text.trim(), ""));
+        Some(Holder { pid: pid.parse().ok()?, what: what.to_string() })
+    }
+
+    /// The holder a lock file names, if any.
+    pub fn parse_file(path: &Path) -> Option<Holder> {
+        let mut text = String::new();
+        fs::File::open(path).ok()?.read_to_string(&mut text).ok()?;
+        Holder::parse(&text)
+    }
+
+    /// Whether the process still exists (Linux: its /proc entry); assumed
+    /// alive where that cannot be told.
+    pub fn alive(&self) -> bool {
+        if cfg!(target_os = "linux") { Path::new("/proc").join(self.pid.to_string()).exists() } else { true }
+    }
+}
+
+/// The writer lock of one run: held while alive, released by `Drop` or
+/// by the kernel when the process dies. The file holds `PID COMMAND` while
+/// held and is emptied on release, so a finished lake's bytes do not
+/// depend on who wrote it.
+#[derive(Debug)]
+pub struct WriterLock {
+    file: fs::File,
+    path: PathBuf,
+}
+
+impl WriterLock {
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+}
+
+impl Drop for WriterLock {
+    fn drop(&mut self) {
+        let _ = self.file.set_len(0);
+        let _ = self.file.unlock();
+    }
+}
+
+/// `path` made absolute with every symlink and `..` resolved, as far as it
+/// exists; the components below the deepest existing ancestor are taken
+/// as written (they name nothing yet, so no symlink can redirect them).
+pub fn resolve_path(path: &Path) -> PathBuf {
+    let abs = if path.is_absolute() {
+        path.to_path_buf()
+    } else {
+        std::env::current_dir().map(|d| d.join(path)).unwrap_or_else(|_| path.to_path_buf())
+    };
+    let mut cur = PathBuf::from("/");
+    let mut exists = true;
+    for c in abs.components() {
+        match c {
+            Component::Prefix(p) => cur = PathBuf::from(p.as_os_str()),
+            Component::RootDir => cur.push("/"),
+            Component::CurDir => {}
+            Component::ParentDir => {
+                // `cur` is canonical while it exists, so its parent is the
+                // physical one.
+                cur.pop();
+                exists = cur.exists();
+            }
+            Component::Normal(n) => {
+                let next = cur.join(n);
+                if exists && fs::symlink_metadata(&next).is_ok() {
+                    cur = fs::canonicalize(&next).unwrap_or(next);
+                } else {
+                    exists = false;
+                    cur = next;
+                }
+            }
+        }
+    }
+    cur
+}
+
+/// A reader's view of the lake: every run's commit records, read once.
+#[derive(Clone, Debug, Default)]
+pub struct Snapshot {
+    /// (run, its commits in batch order), runs sorted.
+    pub runs: Vec<(String, Vec<Commit>)>,
+}
+
+impl Snapshot {
+    /// Every committed file, with its run and batch.
+    pub fn files(&self) -> impl Iterator<Item = (&str, &Commit, &CommitFile)> {
+        self.runs
+            .iter()
+            .flat_map(|(r, cs)| cs.iter().flat_map(move |c| c.files.iter().map(move |f| (r.as_str(), c, f))))
+    }
+}
+
+/// What `Lake::drop_run` removed.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct Dropped {
+    pub batches: usize,
+    pub files: usize,
+    /// A drop interrupted earlier was finished first.
+    pub finished_earlier: bool,
+}
+
 impl Lake {
     /// Opens the lake at `root`, creating it if it does not exist.
     pub fn create_or_open(root: &Path) -> Result<Lake> {
         let manifest = root.join(LAKE_FILE);
         if !manifest.exists() {
-            if root.exists() && fs::read_dir(root).at(root)?.next().is_some() {
+            // Another process creating the same lake at this moment leaves
+            // only its temporary manifest.
+            let foreign = root.exists()
+                && fs::read_dir(root).at(root)?.any(|e| {
+                    e.is_ok_and(|e| !e.file_name().to_string_lossy().starts_with(&format!("{TMP_PREFIX}{LAKE_FILE}")))
+                });
+            if foreign && !manifest.exists() {
                 return Err(Error::Usage(format!(
                     "{} exists, is not empty and is not a lake (no {LAKE_FILE})",
                     root.display()
                 )));
             }
             fs::create_dir_all(root).at(root)?;
+            // A temporary name of this process's own, so that two processes
+            // creating one lake both succeed (with the same bytes).
             let text = serde_json::to_vec_pretty(&LakeManifest::current()).expect("manifest");
-            write_atomic(&manifest, &text)?;
+            let tmp = root.join(format!("{TMP_PREFIX}{LAKE_FILE}.{}", std::process::id()));
+            let mut f = fs::File::create(&tmp).at(&tmp)?;
+            f.write_all(&text).at(&tmp)?;
+            f.sync_all().at(&tmp)?;
+            drop(f);
+            fs::rename(&tmp, &manifest).at(&manifest)?;
+            sync_dir(root)?;
         }
-        Lake::open(root)
+        let lake = Lake::open(root)?;
+        // Temporary manifests of creators killed before their rename.
+        for (p, pid) in lake.temporary_manifests()? {
+            if !(Holder { pid, what: String::new() }).alive() {
+                fs::remove_file(&p).at(&p)?;
+            }
+        }
+        Ok(lake)
     }
 
     /// Opens an existing lake, checking its format version.
@@ -138,6 +379,22 @@ impl Lake {
         &self.root
     }
 
+    /// The temporary manifests in the lake's folder (`.tmp-lake.json.PID`),
+    /// with their creators' pids.
+    pub fn temporary_manifests(&self) -> Result<Vec<(PathBuf, u32)>> {
+        let prefix = format!("{TMP_PREFIX}{LAKE_FILE}.");
+        let mut out = Vec::new();
+        for e in fs::read_dir(&self.root).at(&self.root)? {
+            let e = e.at(&self.root)?;
+            let name = e.file_name().to_string_lossy().into_owned();
+            if let Some(pid) = name.strip_prefix(&prefix).and_then(|p| p.parse().ok()) {
+                out.push((e.path(), pid));
+            }
+        }
+        out.sort();
+        Ok(out)
+    }
+
     pub fn run_dir(&self, run: &str) -> PathBuf {
         self.root.join("runs").join(run)
     }
@@ -148,6 +405,24 @@ impl Lake {
 
     pub fn commits_dir(&self, run: &str) -> PathBuf {
         self.run_dir(run).join("commits")
+    }
+
+    /// Where a run's batches are written before their commit.
+    pub fn staging_root(&self, run: &str) -> PathBuf {
+        self.run_dir(run).join("staging")
+    }
+
+    pub fn staging_dir(&self, run: &str, batch: &str) -> PathBuf {
+        self.staging_root(run).join(batch)
+    }
+
+    pub fn lock_path(&self, run: &str) -> PathBuf {
+        self.run_dir(run).join(LOCK_FILE)
+    }
+
+    /// The folder of a half-dropped run.
+    pub fn drop_dir(&self, run: &str) -> PathBuf {
+        self.root.join("runs").join(format!("{DROP_PREFIX}{run}"))
     }
 
     pub fn table_dir(&self, table: &str, run: &str) -> PathBuf {
@@ -166,6 +441,12 @@ impl Lake {
         self.root.join(rel)
     }
 
+    /// Whether `path` (resolved: symlinks, `..`, relative to the working
+    /// directory) is the lake's folder or inside it.
+    pub fn contains(&self, path: &Path) -> bool {
+        resolve_path(path).starts_with(resolve_path(&self.root))
+    }
+
     /// Runs in the lake, sorted.
     pub fn runs(&self) -> Result<Vec<String>> {
         let dir = self.root.join("runs");
@@ -175,8 +456,11 @@ impl Lake {
         let mut out = Vec::new();
         for e in fs::read_dir(&dir).at(&dir)? {
             let e = e.at(&dir)?;
-            if e.path().join("run.json").exists() {
-                out.push(e.file_name().to_string_lossy().into_owned());
+            let name = e.file_name().to_string_lossy().into_owned();
+            // A dot name is no run (run names cannot start with a dot): a
+            // run being dropped.
+            if !name.starts_with('.') && e.path().join("run.json").exists() {
+                out.push(name);
             }
         }
         out.sort();
@@ -237,32 +521,144 @@ impl Lake {
             .collect()
     }
 
+    /// Writes a commit record: the batch is visible from its rename on.
+    /// One line of JSON (a record of a large batch holds many segments).
     pub fn commit(&self, run: &str, commit: &Commit) -> Result<()> {
         let path = self.commits_dir(run).join(format!("{}.json", commit.batch));
-        write_atomic(&path, &serde_json::to_vec_pretty(commit).expect("commit"))
+        let mut text = serde_json::to_vec(commit).expect("commit");
+        text.push(b'\n');
+        write_atomic(&path, &text)
     }
 
-    /// Removes everything of `run` that no commit names: temporary files and
-    /// files renamed into place by a batch killed before its commit record.
-    /// Returns the removed paths.
-    pub fn sweep(&self, run: &str) -> Result<Vec<PathBuf>> {
-        let committed: std::collections::BTreeSet<String> =
-            self.commits(run)?.iter().flat_map(|c| c.files.iter().map(|f| f.path.clone())).collect();
-        let mut dirs = vec![self.log_dir(run), self.commits_dir(run)];
-        for k in magma_schemas::events::EventKind::ALL {
-            dirs.push(self.table_dir(k.table(), run));
+    /// Every run's commit records, as of now: what a reader reads.
+    pub fn snapshot(&self) -> Result<Snapshot> {
+        let mut out = Snapshot::default();
+        for run in self.runs()? {
+            let commits = self.commits(&run)?;
+            out.runs.push((run, commits));
         }
+        Ok(out)
+    }
+
+    /// The path of a committed file after checking that it is there with
+    /// the size its commit recorded: what every reader checks before
+    /// reading (a stat, not a hash).
+    pub fn committed_path(&self, f: &CommitFile) -> Result<PathBuf> {
+        let p = self.abs(&f.path);
+        match fs::metadata(&p) {
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+                Err(Error::corrupt(&p, format!("a committed file is missing; {}", self.damage_hint(f))))
+            }
+            Err(e) => Err(Error::Io { path: p, err: e }),
+            Ok(m) if m.len() != f.bytes => Err(Error::corrupt(
+                &p,
+                format!("{} bytes where its commit recorded {}; {}", m.len(), f.bytes, self.damage_hint(f)),
+            )),
+            Ok(_) => Ok(p),
+        }
+    }
+
+    /// A committed file's bytes, checked against its whole hash.
+    pub fn read_verified(&self, f: &CommitFile) -> Result<Vec<u8>> {
+        let p = self.committed_path(f)?;
+        let bytes = fs::read(&p).at(&p)?;
+        f.verify(&bytes).map_err(|m| Error::corrupt(&p, format!("{m}; {}", self.damage_hint(f))))?;
+        Ok(bytes)
+    }
+
+    /// What to do about a damaged committed file.
+    pub fn damage_hint(&self, f: &CommitFile) -> String {
+        let lake = self.root.display();
+        if f.is_parquet() {
+            format!("`magma lake check --lake {lake} --repair` rebuilds it from the run's MCAP log")
+        } else {
+            format!(
+                "the log is the source of truth and cannot be rebuilt; `magma lake check --lake {lake}` lists the damage"
+            )
+        }
+    }
+
+    /// Takes the writer lock of `run` (creating the run's folder), or
+    /// refuses in one line naming the process that holds it. `what` is the
+    /// command, recorded for that message.
+    pub fn lock_writer(&self, run: &str, what: &str) -> Result<WriterLock> {
+        check_name("run", run)?;
+        let dir = self.run_dir(run);
+        fs::create_dir_all(&dir).at(&dir)?;
+        let Some(lock) = try_lock(&self.lock_path(run), what)? else {
+            let who = match self.holder_waiting(run) {
+                Some(h) if h.what.is_empty() => format!("pid {}", h.pid),
+                Some(h) => format!("pid {} (`magma {}`)", h.pid, h.what),
+                None => "another process".to_string(),
+            };
+            return Err(Error::Usage(format!(
+                "run {run:?} is being written by {who}; one writer per run: wait for it to finish or stop it"
+            )));
+        };
+        if self.drop_dir(run).exists() {
+            return Err(Error::Usage(format!(
+                "run {run:?} was being dropped when that stopped; `magma lake drop-run --lake {} --run {run}` finishes it",
+                self.root.display()
+            )));
+        }
+        Ok(lock)
+    }
+
+    /// The process named in `run`'s lock file, if any (the holder when it
+    /// is alive; a writer that died leaves its pid until the next one).
+    pub fn holder(&self, run: &str) -> Option<Holder> {
+        Holder::parse_file(&self.lock_path(run))
+    }
+
+    /// A live writer of `run`, told from its lock file without touching
+    /// the lock (a reader probing it could make a starting writer fail).
+    pub fn active_writer(&self, run: &str) -> Option<Holder> {
+        self.holder(run).filter(Holder::alive)
+    }
+
+    /// The holder, given a moment to write its pid after taking the lock.
+    fn holder_waiting(&self, run: &str) -> Option<Holder> {
+        for _ in 0..50 {
+            if let Some(h) = self.holder(run) {
+                return Some(h);
+            }
+            std::thread::sleep(std::time::Duration::from_millis(10));
+        }
+        None
+    }
+
+    /// The table folders of `run`.
+    fn table_dirs(&self, run: &str) -> Vec<PathBuf> {
+        EventKind::ALL.iter().map(|k| self.table_dir(k.table(), run)).collect()
+    }
+
+    /// Removes everything of `run` that no commit names: its staging
+    /// folder, temporary files and files renamed into place by a batch
+    /// killed before its commit record. Only under the run's writer lock.
+    /// Returns the removed files.
+    pub fn sweep(&self, run: &str, _lock: &WriterLock) -> Result<Vec<PathBuf>> {
+        let committed: BTreeSet<String> =
+            self.commits(run)?.iter().flat_map(|c| c.files.iter().map(|f| f.path.clone())).collect();
         let mut removed = Vec::new();
+        let staging = self.staging_root(run);
+        if staging.exists() {
+            removed.extend(files_under(&staging)?);
+            fs::remove_dir_all(&staging).at(&staging)?;
+        }
+        let mut dirs = vec![self.log_dir(run), self.commits_dir(run)];
+        dirs.extend(self.table_dirs(run));
         for d in dirs {
             if !d.exists() {
                 continue;
             }
-            for e in fs::read_dir(&d).at(&d)? {
-                let p = e.at(&d)?.path();
+            let is_commit_dir = d == self.commits_dir(run);
+            for p in files_under(&d)? {
                 let name = p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-                let is_commit_dir = d == self.commits_dir(run);
-                let keep =
-                    if is_commit_dir { !name.starts_with(TMP_PREFIX) } else { committed.contains(&self.rel(&p)) };
+                let keep = if is_commit_dir {
+                    !name.starts_with(TMP_PREFIX) && p.parent() == Some(d.as_path())
+                } else {
+                    committed.contains(&self.rel(&p))
+                };
                 if !keep {
                     fs::remove_file(&p).at(&p)?;
                     removed.push(p);
@@ -272,4 +668,94 @@ impl Lake {
         removed.sort();
         Ok(removed)
     }
+
+    /// Removes `run` and every file of it. The run leaves every reader's
+    /// view at once (its folder is renamed to a dot name, which no reader
+    /// lists), then its table files are deleted; a drop that is stopped
+    /// half way is finished by the next one (or `lake check --repair`),
+    /// and no writer starts on the name meanwhile. Refused while a writer
+    /// holds the run's lock. A query that took its snapshot before the
+    /// rename and reads a file after its deletion fails with the
+    /// missing-file error.
+    pub fn drop_run(&self, run: &str) -> Result<Dropped> {
+        check_name("run", run)?;
+        let mut out = Dropped::default();
+        let marker = self.drop_dir(run);
+        if marker.exists() {
+            if self.has_run(run) {
+                return Err(Error::Usage(format!(
+                    "run {run:?} exists beside an unfinished drop of an earlier run of that name ({}); remove one by hand",
+                    marker.display()
+                )));
+            }
+            self.finish_drop(run, None, &mut out)?;
+            out.finished_earlier = true;
+            return Ok(out);
+        }
+        self.require_run(run)?;
+        let lock = self.lock_writer(run, "lake drop-run")?;
+        out.batches = self.commits(run)?.len();
+        // The lock file moves with the folder: the lock stays held.
+        fs::rename(self.run_dir(run), &marker).at(&marker)?;
+        sync_dir(&self.root.join("runs"))?;
+        self.finish_drop(run, Some(lock), &mut out).map(|()| out)
+    }
+
+    /// Deletes the table files of a run whose folder is already renamed to
+    /// its drop name, then that folder. `lock` is the run's writer lock if
+    /// the caller holds it.
+    fn finish_drop(&self, run: &str, lock: Option<WriterLock>, out: &mut Dropped) -> Result<()> {
+        let marker = self.drop_dir(run);
+        let _lock = match lock {
+            Some(l) => l,
+            None => try_lock(&marker.join(LOCK_FILE), "lake drop-run")?
+                .ok_or_else(|| Error::Usage(format!("run {run:?} is being dropped by another process; wait for it")))?,
+        };
+        for d in self.table_dirs(run) {
+            if d.exists() {
+                out.files += files_under(&d)?.len();
+                fs::remove_dir_all(&d).at(&d)?;
+            }
+        }
+        out.files += files_under(&marker.join("log"))?.len();
+        fs::remove_dir_all(&marker).at(&marker)?;
+        sync_dir(&self.root.join("runs"))
+    }
+}
+
+/// Takes the lock on `path` (creating the file) and records this process
+/// in it, or `None` if another open file holds it.
+fn try_lock(path: &Path, what: &str) -> Result<Option<WriterLock>> {
+    let mut file = fs::OpenOptions::new().read(true).write(true).create(true).truncate(false).open(path).at(path)?;
+    match file.try_lock() {
+        Ok(()) => {}
+        Err(fs::TryLockError::WouldBlock) => return Ok(None),
+        Err(fs::TryLockError::Error(e)) => return Err(Error::Io { path: path.to_path_buf(), err: e }),
+    }
+    file.set_len(0).at(path)?;
+    file.rewind().at(path)?;
+    file.write_all(format!("{} {what}\n", std::process::id()).as_bytes()).at(path)?;
+    Ok(Some(WriterLock { file, path: path.to_path_buf() }))
+}
+
+/// Every file under `dir` (recursively), sorted; none if it does not exist.
+pub fn files_under(dir: &Path) -> Result<Vec<PathBuf>> {
+    let mut out = Vec::new();
+    if !dir.exists() {
+        return Ok(out);
+    }
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in fs::read_dir(&d).at(&d)? {
+            let e = e.at(&d)?;
+            let p = e.path();
+            if e.file_type().at(&p)?.is_dir() {
+                stack.push(p);
+            } else {
+                out.push(p);
+            }
+        }
+    }
+    out.sort();
+    Ok(out)
 }

@@ -2,7 +2,9 @@
 //! actions on its path through the world's one transition function. The
 //! node id names its task, the commit records name the task's batch file,
 //! and the MCAP chunk index yields only that task's chunks: no scan of the
-//! run. Models are never called; logged actions are replayed.
+//! run. Models are never called; logged actions are replayed. Every MCAP
+//! file is checked against the blake3 its commit recorded before it is
+//! read (a batch file is small next to the replay it feeds).
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -107,6 +109,7 @@ fn batch_files(lake: &Lake, run: &str, task: u32) -> Result<Vec<PathBuf>> {
             let f = c.files.iter().find(|f| f.path.ends_with(".mcap")).ok_or_else(|| {
                 Error::corrupt(lake.commits_dir(run), format!("batch {} names no MCAP file", c.batch))
             })?;
+            lake.read_verified(f)?;
             out.push(lake.abs(&f.path));
         }
     }
@@ -199,6 +202,7 @@ pub fn verify(lake: &Lake, run: &str) -> Result<Verified> {
     let mut order: Vec<(PathBuf, Vec<u32>)> = Vec::new();
     for c in lake.commits(run)? {
         let Some(f) = c.files.iter().find(|f| f.path.ends_with(".mcap")) else { continue };
+        lake.read_verified(f)?;
         let path = lake.abs(&f.path);
         let mut first = Vec::new();
         for &task in &c.tasks {

@@ -259,17 +259,29 @@ pub fn record_batch(kind: EventKind, rows: &[Vec<Cell>]) -> RecordBatch {
     t.finish()
 }
 
-/// Writes the rows of `table` to `path`; returns the row count.
-pub fn write_table(path: &Path, table: TableBuilder) -> Result<u64> {
-    let f = File::create(path).at(path)?;
+/// Writes the rows of `table` to `path`, synced; returns the row count and
+/// the byte offsets where each column chunk starts and ends (the bounds of
+/// the segments a commit hashes).
+pub fn write_table(path: &Path, table: TableBuilder) -> Result<(u64, Vec<u64>)> {
+    let mut f = File::create(path).at(path)?;
     let n = table.len() as u64;
     let batch = table.finish();
     let mut w =
-        ArrowWriter::try_new(f, batch.schema(), Some(writer_properties())).map_err(|e| Error::corrupt(path, e))?;
+        ArrowWriter::try_new(&mut f, batch.schema(), Some(writer_properties())).map_err(|e| Error::corrupt(path, e))?;
     w.write(&batch).map_err(|e| Error::corrupt(path, e))?;
-    let f = w.into_inner().map_err(|e| Error::corrupt(path, e))?;
+    let meta = w.close().map_err(|e| Error::corrupt(path, e))?;
     f.sync_all().at(path)?;
-    Ok(n)
+    let bounds = meta
+        .row_groups()
+        .iter()
+        .flat_map(|rg| {
+            rg.columns().iter().flat_map(|c| {
+                let (start, len) = c.byte_range();
+                [start, start + len]
+            })
+        })
+        .collect();
+    Ok((n, bounds))
 }
 
 /// Reads a whole Parquet file: its schema and all rows as record batches.

@@ -19,8 +19,12 @@ use serde::{Deserialize, Serialize};
 /// state hash (2026-12-16) and the transitions' `action_digest` column. 3:
 /// the `chat_messages` table, logged once per message, which model calls
 /// name by id (`model_calls.messages`) instead of carrying their chat; the
-/// tasks' `tools`.
-pub const FORMAT_VERSION: u32 = 3;
+/// tasks' `tools`. 4: commit records hold, beside each file's blake3, the
+/// hashes of a Parquet file's segments (column chunks, footer) that readers
+/// check as they read, written as one JSON line; batches are written in the
+/// run's `staging/` folder, outside every folder a reader lists; the run's
+/// `writer.lock`.
+pub const FORMAT_VERSION: u32 = 4;
 
 /// The seven scenarios of the paper's Appendix "Scenario Definitions".
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]

@@ -179,6 +179,13 @@ pub fn export_sft(
     shard_rows: usize,
 ) -> Result<ExportReport> {
     session.lake().require_run(run)?;
+    if session.lake().contains(out) {
+        return Err(Error::Usage(format!(
+            "--out {} is inside the lake {}, which only `magma gen` writes; export outside it",
+            out.display(),
+            session.lake().root().display()
+        )));
+    }
     if shard_rows == 0 {
         return Err(Error::Usage("--shard-rows must be at least 1".into()));
     }

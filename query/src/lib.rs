@@ -9,6 +9,7 @@ pub mod export;
 pub mod format;
 pub mod metrics;
 pub mod session;
+pub mod snapshot;
 pub mod views;
 
 pub use error::{Error, Result};

@@ -1,9 +1,12 @@
 //! A DataFusion session over one lake: every table registered with its
 //! explicit schema and the Hive partition `run`, the sort order the writer
 //! guarantees, the views of `sql/`, a memory limit with spilling to a
-//! temporary directory, and the read-only guard of `magma query`.
+//! temporary directory, and the read-only guard of `magma query`. The
+//! tables read the lake's committed snapshot as of the session's opening
+//! (`snapshot::SnapshotStore`): exactly the files commit records name, each
+//! checked present with its recorded size, its bytes checked against their
+//! hashes as they are read.
 
-use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -16,15 +19,17 @@ use datafusion::error::DataFusionError;
 use datafusion::execution::cache::cache_manager::CacheManagerConfig;
 use datafusion::execution::disk_manager::{DiskManagerBuilder, DiskManagerMode};
 use datafusion::execution::memory_pool::{GreedyMemoryPool, TrackConsumersPool};
+use datafusion::execution::object_store::ObjectStoreUrl;
 use datafusion::execution::runtime_env::RuntimeEnvBuilder;
 use datafusion::logical_expr::{LogicalPlan, SortExpr, col};
 use datafusion::prelude::{SQLOptions, SessionConfig, SessionContext};
 use magma_ingest::Lake;
-use magma_ingest::lake::TMP_PREFIX;
+use magma_ingest::lake::resolve_path;
 use magma_schemas::events::EventKind;
 use magma_schemas::tables::{PARTITION_COLUMN, schema};
 
 use crate::error::{Error, Result};
+use crate::snapshot::SnapshotStore;
 use crate::views::VIEWS;
 
 /// The bound on the memory a query's operators may hold when the machine's
@@ -106,12 +111,23 @@ pub struct LakeSession {
     ctx: SessionContext,
     runtime: tokio::runtime::Runtime,
     lake: Lake,
+    /// The lake's folder, resolved: nothing the session writes goes there.
+    root: PathBuf,
+    /// Tables with committed files (the rest are empty).
+    tables: std::collections::BTreeMap<EventKind, PathBuf>,
 }
 
 impl LakeSession {
     /// Opens the lake at `root` and registers its tables and views.
     pub fn open(root: &Path, opts: &SessionOptions) -> Result<LakeSession> {
         let lake = Lake::open(root)?;
+        let resolved = resolve_path(root);
+        if let Some(dir) = &opts.spill_dir
+            && lake.contains(dir)
+        {
+            return Err(Error::Usage(format!("the spill directory {} is inside the lake", dir.display())));
+        }
+        let (store, tables) = snapshot_store(&lake, &resolved)?;
         let threads = opts.threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(2, |n| n.get()));
         let runtime = tokio::runtime::Builder::new_multi_thread()
             .worker_threads(threads.max(1))
@@ -133,7 +149,7 @@ impl LakeSession {
         // long campaign has, and an evicting cache re-reads every file per
         // query. The caps bound what the caches may hold, not what they
         // take; the lake's files never change under a session (batches are
-        // immutable once committed, and a session refuses uncommitted ones).
+        // immutable once committed, and a session reads a fixed snapshot).
         let caches = CacheManagerConfig::default()
             .with_list_files_cache_limit(CACHE_LIST_LIMIT)
             .with_file_statistics_cache_limit(CACHE_STATISTICS_LIMIT)
@@ -152,6 +168,7 @@ impl LakeSession {
             )))
             .with_disk_manager_builder(disk)
             .build_arc()?;
+        env.register_object_store(ObjectStoreUrl::local_filesystem().as_ref(), Arc::new(store));
         // DataFusion's own settings can be tuned from the environment
         // (`DATAFUSION_EXECUTION_BATCH_SIZE=32768`, ...); the ones below are
         // the session's and win.
@@ -164,8 +181,7 @@ impl LakeSession {
             // a small limit so that sorts spill instead of failing.
             .set_usize("datafusion.execution.sort_spill_reservation_bytes", (opts.memory_limit / 16).min(10 << 20));
         let ctx = SessionContext::new_with_config_rt(config, env);
-        let session = LakeSession { ctx, runtime, lake };
-        session.check_committed()?;
+        let session = LakeSession { ctx, runtime, lake, root: resolved, tables };
         for kind in EventKind::ALL {
             session.register(kind)?;
         }
@@ -191,53 +207,33 @@ impl LakeSession {
         self.runtime.block_on(f)
     }
 
-    /// Every Parquet file a reader would list must be named by a commit: a
-    /// batch killed between its renames and its commit record leaves files
-    /// that `--resume` sweeps, and SQL must not count them meanwhile.
-    fn check_committed(&self) -> Result<()> {
-        let mut committed = BTreeSet::new();
-        for run in self.lake.runs()? {
-            for c in self.lake.commits(&run)? {
-                committed.extend(c.files.into_iter().map(|f| f.path));
-            }
-        }
-        let root = self.lake.tables_root();
-        for kind in EventKind::ALL {
-            let dir = root.join(kind.table());
-            for file in parquet_files(&dir)? {
-                let rel = self.lake.rel(&file);
-                if !committed.contains(&rel) {
-                    return Err(Error::Usage(format!(
-                        "{rel} is named by no commit (an interrupted batch); finish the run with `magma gen --resume` first"
-                    )));
-                }
-            }
-        }
-        Ok(())
-    }
-
     fn register(&self, kind: EventKind) -> Result<()> {
-        let dir = self.lake.tables_root().join(kind.table());
-        let table: Arc<dyn datafusion::catalog::TableProvider> = if parquet_files(&dir)?.is_empty() {
-            // No file yet (a lake without coach runs has no interventions):
-            // an empty table with the same schema, so queries still plan.
-            Arc::new(MemTable::try_new(table_schema(kind), vec![vec![]])?)
-        } else {
-            // The glob skips the writer's hidden temporary files.
-            let url = ListingTableUrl::parse(format!("{}/[!.]*.parquet", dir.display()))?;
-            let mut options = ListingOptions::new(Arc::new(ParquetFormat::default()))
-                .with_file_extension(".parquet")
-                .with_table_partition_cols(vec![(PARTITION_COLUMN.to_string(), DataType::Utf8)]);
-            if let Some(key) = sort_key(kind) {
-                let order: Vec<SortExpr> = if kind == EventKind::TaskStarted {
-                    vec![col("task").sort(true, false)]
-                } else {
-                    vec![col("task").sort(true, false), col(key).sort(true, false)]
-                };
-                options = options.with_file_sort_order(vec![order]);
+        let table: Arc<dyn datafusion::catalog::TableProvider> = match self.tables.get(&kind) {
+            // No committed file yet (a lake without coach runs has no
+            // interventions): an empty table with the same schema, so
+            // queries still plan.
+            None => Arc::new(MemTable::try_new(table_schema(kind), vec![vec![]])?),
+            Some(dir) => {
+                // The folder as the snapshot store lists it: committed files only.
+                let url = ListingTableUrl::parse(format!("{}/", dir.display()))?;
+                // No footer prefetch: it would read the tail of the last
+                // column chunk with the footer, and a segment is checked
+                // whole (the footer is then read in two small reads).
+                let format = ParquetFormat::default().with_metadata_size_hint(None);
+                let mut options = ListingOptions::new(Arc::new(format))
+                    .with_file_extension(".parquet")
+                    .with_table_partition_cols(vec![(PARTITION_COLUMN.to_string(), DataType::Utf8)]);
+                if let Some(key) = sort_key(kind) {
+                    let order: Vec<SortExpr> = if kind == EventKind::TaskStarted {
+                        vec![col("task").sort(true, false)]
+                    } else {
+                        vec![col("task").sort(true, false), col(key).sort(true, false)]
+                    };
+                    options = options.with_file_sort_order(vec![order]);
+                }
+                let config = ListingTableConfig::new(url).with_listing_options(options).with_schema(schema(kind));
+                Arc::new(ListingTable::try_new(config)?)
             }
-            let config = ListingTableConfig::new(url).with_listing_options(options).with_schema(schema(kind));
-            Arc::new(ListingTable::try_new(config)?)
         };
         self.ctx.register_table(kind.table(), table)?;
         Ok(())
@@ -248,7 +244,8 @@ impl LakeSession {
     /// memory tables, `COPY` to a file) but never on the lake's tables,
     /// which only `magma gen` appends to.
     pub fn query(&self, sql: &str, allow_write: bool) -> Result<(SchemaRef, Vec<RecordBatch>)> {
-        self.block_on(run_query(self.ctx.clone(), sql.to_string(), allow_write)).map_err(Error::Query)
+        self.block_on(run_query(self.ctx.clone(), sql.to_string(), allow_write, self.root.clone()))
+            .map_err(Error::Query)
     }
 
     /// Runs read-only queries at once on the session's threads and returns
@@ -256,8 +253,10 @@ impl LakeSession {
     /// (`magma metrics`) keep both cores busy where one query's plan has a
     /// serial phase (a hash join's build side, a final aggregation).
     pub fn query_all(&self, sqls: &[String]) -> Vec<Result<(SchemaRef, Vec<RecordBatch>)>> {
-        let tasks: Vec<_> =
-            sqls.iter().map(|sql| self.runtime.spawn(run_query(self.ctx.clone(), sql.clone(), false))).collect();
+        let tasks: Vec<_> = sqls
+            .iter()
+            .map(|sql| self.runtime.spawn(run_query(self.ctx.clone(), sql.clone(), false, self.root.clone())))
+            .collect();
         tasks
             .into_iter()
             .map(|t| match self.block_on(t) {
@@ -272,6 +271,7 @@ async fn run_query(
     ctx: SessionContext,
     sql: String,
     allow_write: bool,
+    lake_root: PathBuf,
 ) -> std::result::Result<(SchemaRef, Vec<RecordBatch>), String> {
     let sql = sql.as_str();
     let plan = ctx.state().create_logical_plan(sql).await.map_err(|e| describe(&e, sql))?;
@@ -285,6 +285,8 @@ async fn run_query(
         && table_names().contains(&d.table_name.table())
     {
         return Err(format!("table {} belongs to the lake and only `magma gen` appends to it", d.table_name.table()));
+    } else {
+        crate::snapshot::refuse_lake_targets(&plan, &lake_root)?;
     }
     let df = ctx.execute_logical_plan(plan).await.map_err(|e| describe(&e, sql))?;
     let schema: SchemaRef = Arc::new(df.schema().as_arrow().clone());
@@ -292,26 +294,22 @@ async fn run_query(
     Ok((schema, batches))
 }
 
-/// The visible (not temporary) Parquet files under a table directory.
-fn parquet_files(dir: &Path) -> Result<Vec<PathBuf>> {
-    let mut out = Vec::new();
-    if !dir.exists() {
-        return Ok(out);
+/// The snapshot store of `lake` (resolved to `root`): every committed
+/// Parquet file, checked present with its recorded size; and the tables
+/// that have any, with their folders under `root`.
+fn snapshot_store(lake: &Lake, root: &Path) -> Result<(SnapshotStore, std::collections::BTreeMap<EventKind, PathBuf>)> {
+    let snapshot = lake.snapshot()?;
+    let mut files = Vec::new();
+    let mut tables = std::collections::BTreeMap::new();
+    for (_, _, f) in snapshot.files() {
+        let Some(kind) = f.table() else { continue };
+        let p = lake.committed_path(f)?;
+        let md = std::fs::metadata(&p).map_err(|e| Error::Io { path: p.clone(), message: e.to_string() })?;
+        tables.entry(kind).or_insert_with(|| root.join("tables").join(kind.table()));
+        files.push((root.join(&f.path), f, md));
     }
-    let mut stack = vec![dir.to_path_buf()];
-    while let Some(d) = stack.pop() {
-        for e in std::fs::read_dir(&d).map_err(|e| Error::Usage(format!("{}: {e}", d.display())))? {
-            let p = e.map_err(|e| Error::Usage(format!("{}: {e}", d.display())))?.path();
-            let name = p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-            if p.is_dir() {
-                stack.push(p);
-            } else if name.ends_with(".parquet") && !name.starts_with(TMP_PREFIX) {
-                out.push(p);
-            }
-        }
-    }
-    out.sort();
-    Ok(out)
+    let store = SnapshotStore::new(root.to_path_buf(), files).map_err(Error::Usage)?;
+    Ok((store, tables))
 }
 
 /// `s` as a SQL string literal.

@@ -45,7 +45,8 @@ fn duckdb_recomputes_subtree_success_and_selection_identically() {
     assert_eq!(r.code, 0, "{r:?}");
     generate(l, "b2", "magma-gen", &["--seed", "4", "--branching", "2"]);
     generate(l, "bon", "best-of-n", &["--policy", "noisy-oracle:large"]);
-    let Some(python) = python_or_skip("requirements.txt", "duckdb_recomputes_subtree_success_and_selection_identically")
+    let Some(python) =
+        python_or_skip("requirements.txt", "duckdb_recomputes_subtree_success_and_selection_identically")
     else {
         return;
     };
@@ -171,10 +172,13 @@ fn bad_input_gets_one_line_errors() {
     assert_one_line_error(&r, "only `magma gen` appends");
     let r = run(BIN, &["query", "--lake", l, "--allow-write", "CREATE VIEW v AS SELECT 1 AS one"]);
     assert_eq!(r.code, 0, "{r:?}");
-    // A file no commit names (a batch killed before its commit record).
+    // A file no commit names (a batch killed before its commit record) is
+    // not read.
+    let count = "SELECT COUNT(*) AS n FROM nodes";
+    let before = magma_tests::query_json(BIN, l, count);
     let stray = dir.join("tables/nodes/run=mg/batch-99999.parquet");
     std::fs::copy(dir.join("tables/nodes/run=mg").read_dir().unwrap().next().unwrap().unwrap().path(), &stray).unwrap();
-    assert_one_line_error(&run(BIN, &["query", "--lake", l, "SELECT 1"]), "named by no commit");
+    assert_eq!(magma_tests::query_json(BIN, l, count), before);
     std::fs::remove_file(&stray).unwrap();
     // DataFusion's settings from the environment: applied, and a bad one is
     // a one-line error.
@@ -188,7 +192,8 @@ fn bad_input_gets_one_line_errors() {
     // A corrupt committed file.
     let f = dir.join("tables/nodes/run=mg").read_dir().unwrap().next().unwrap().unwrap().path();
     std::fs::write(&f, b"not parquet").unwrap();
-    assert_one_line_error(&run(BIN, &["query", "--lake", l, "SELECT COUNT(*) FROM nodes"]), "Parquet");
+    let r = run(BIN, &["query", "--lake", l, "SELECT COUNT(*) FROM nodes"]);
+    assert_one_line_error(&r, &format!("{}: 11 bytes where its commit recorded", f.display()));
 }
 
 #[test]

@@ -1,0 +1,351 @@
+//! The lake's committed snapshot as the object store behind a session's
+//! `file://` URLs. Inside the lake's folder, a listing yields exactly the
+//! Parquet files that commit records named when the session opened (with
+//! the size and time each had then), so a batch in progress, or one left by
+//! a kill, is never read, and a batch committed later is not seen; every
+//! byte read from a committed file is checked against the hashes its commit
+//! recorded, a segment (a column chunk, or the footer with the page
+//! indexes) at a time, each once per session; and nothing is written,
+//! copied, renamed or deleted. Outside the lake it is the local file
+//! system.
+
+use std::collections::BTreeMap;
+use std::fmt;
+use std::ops::Range;
+use std::path::{Path as FsPath, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use async_trait::async_trait;
+use bytes::Bytes;
+use datafusion::object_store::local::LocalFileSystem;
+use datafusion::object_store::path::Path;
+use datafusion::object_store::{
+    Attributes, CopyOptions, GetOptions, GetResult, GetResultPayload, ListResult, MultipartUpload, ObjectMeta,
+    ObjectStore, PutMultipartOptions, PutOptions, PutPayload, PutResult, RenameOptions,
+};
+use futures::stream::{self, BoxStream, StreamExt};
+use magma_ingest::lake::{CommitFile, resolve_path, segment_digest};
+
+type StoreResult<T> = datafusion::object_store::Result<T>;
+
+/// A committed file as the session sees it.
+struct Entry {
+    meta: ObjectMeta,
+    /// The file on disk, for messages.
+    fs_path: PathBuf,
+    /// (start, end, hash) covering the file; one segment checked against
+    /// the whole file's hash when the record has none.
+    segments: Vec<(u64, u64, String)>,
+    whole: Option<String>,
+    verified: Vec<AtomicBool>,
+}
+
+impl Entry {
+    /// The segments overlapping `r`, as an index range.
+    fn overlapping(&self, r: &Range<u64>) -> Range<usize> {
+        let first = self.segments.partition_point(|s| s.1 <= r.start);
+        let last = self.segments.partition_point(|s| s.0 < r.end);
+        first..last.max(first)
+    }
+
+    fn check(&self, i: usize, bytes: &[u8]) -> Result<(), String> {
+        let (start, end, want) = &self.segments[i];
+        let ok = match &self.whole {
+            Some(h) => magma_ingest::lake::digest(bytes) == *h,
+            None => segment_digest(bytes) == *want,
+        };
+        if ok {
+            self.verified[i].store(true, Ordering::Relaxed);
+            Ok(())
+        } else {
+            Err(format!(
+                "{}: bytes {start}..{end} differ from the hash its commit recorded (damaged since it was committed); `magma lake check --repair` rebuilds it from the run's log",
+                self.fs_path.display()
+            ))
+        }
+    }
+}
+
+pub struct SnapshotStore {
+    inner: Arc<LocalFileSystem>,
+    /// The lake's folder, resolved, as a file-system path and as the
+    /// store's path.
+    root: PathBuf,
+    root_path: Path,
+    files: BTreeMap<Path, Entry>,
+}
+
+impl fmt::Display for SnapshotStore {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "magma lake snapshot of {}", self.root.display())
+    }
+}
+
+impl fmt::Debug for SnapshotStore {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "SnapshotStore({}, {} files)", self.root.display(), self.files.len())
+    }
+}
+
+fn generic(message: String) -> datafusion::object_store::Error {
+    datafusion::object_store::Error::Generic { store: "magma-lake", source: message.into() }
+}
+
+/// The store's path of a file-system path (absolute, resolved).
+pub fn store_path(p: &FsPath) -> Result<Path, String> {
+    Path::from_absolute_path(p).map_err(|e| format!("{}: {e}", p.display()))
+}
+
+impl SnapshotStore {
+    /// A store over `root` (resolved) holding `files`: each committed
+    /// Parquet file with its path on disk and the metadata read from disk
+    /// when the session opened (already checked against the record's size).
+    pub fn new(root: PathBuf, files: Vec<(PathBuf, &CommitFile, std::fs::Metadata)>) -> Result<SnapshotStore, String> {
+        let root_path = store_path(&root)?;
+        let mut map = BTreeMap::new();
+        for (fs_path, f, md) in files {
+            let location = store_path(&fs_path)?;
+            let mut segments: Vec<(u64, u64, String)> = f.ranges().map(|(a, b, h)| (a, b, h.to_string())).collect();
+            let whole = if segments.is_empty() {
+                segments.push((0, f.bytes, String::new()));
+                Some(f.blake3.clone())
+            } else {
+                None
+            };
+            let last_modified = md.modified().map(chrono_time).unwrap_or_default();
+            let meta =
+                ObjectMeta { location: location.clone(), last_modified, size: f.bytes, e_tag: None, version: None };
+            let verified = segments.iter().map(|_| AtomicBool::new(false)).collect();
+            map.insert(location, Entry { meta, fs_path, segments, whole, verified });
+        }
+        Ok(SnapshotStore { inner: Arc::new(LocalFileSystem::new()), root, root_path, files: map })
+    }
+
+    /// Whether a store path lies in the lake's folder (lexically: what a
+    /// listing or a read names).
+    fn in_lake(&self, p: &Path) -> bool {
+        p.prefix_matches(&self.root_path)
+    }
+
+    /// Refuses a write to `p` if it resolves (symlinks, `..`) into the lake.
+    fn writable(&self, p: &Path) -> StoreResult<()> {
+        let fs = resolve_path(&FsPath::new("/").join(p.as_ref()));
+        if self.in_lake(p) || fs.starts_with(&self.root) {
+            return Err(generic(format!(
+                "{} is inside the lake {}: queries never write into the lake; write outside it",
+                fs.display(),
+                self.root.display()
+            )));
+        }
+        Ok(())
+    }
+
+    /// The bytes of `r` of a committed file, every segment they touch
+    /// checked (a segment not yet checked is read whole, once).
+    async fn read_checked(&self, e: &Entry, r: Range<u64>) -> StoreResult<Bytes> {
+        if r.end > e.meta.size || r.start > r.end {
+            return Err(generic(format!(
+                "{}: bytes {}..{} asked of a {}-byte file",
+                e.fs_path.display(),
+                r.start,
+                r.end,
+                e.meta.size
+            )));
+        }
+        let segs = e.overlapping(&r);
+        if segs.clone().all(|i| e.verified[i].load(Ordering::Relaxed)) {
+            return self.inner.get_ranges(&e.meta.location, std::slice::from_ref(&r)).await.map(|mut v| v.remove(0));
+        }
+        let span = e.segments[segs.start].0..e.segments[segs.end - 1].1;
+        let bytes = self.inner.get_ranges(&e.meta.location, std::slice::from_ref(&span)).await?.remove(0);
+        if bytes.len() as u64 != span.end - span.start {
+            return Err(generic(format!(
+                "{}: shorter than its commit recorded ({} bytes read of {}..{})",
+                e.fs_path.display(),
+                bytes.len(),
+                span.start,
+                span.end
+            )));
+        }
+        for i in segs {
+            if !e.verified[i].load(Ordering::Relaxed) {
+                let (a, b, _) = &e.segments[i];
+                e.check(i, &bytes[(a - span.start) as usize..(b - span.start) as usize]).map_err(generic)?;
+            }
+        }
+        Ok(bytes.slice((r.start - span.start) as usize..(r.end - span.start) as usize))
+    }
+
+    /// The committed files under `prefix` (`None`: all).
+    fn listed(&self, prefix: Option<&Path>) -> Vec<ObjectMeta> {
+        self.files
+            .values()
+            .filter(|e| prefix.is_none_or(|p| e.meta.location.prefix_matches(p)))
+            .map(|e| e.meta.clone())
+            .collect()
+    }
+}
+
+fn chrono_time(t: std::time::SystemTime) -> chrono::DateTime<chrono::Utc> {
+    chrono::DateTime::<chrono::Utc>::from(t)
+}
+
+#[async_trait]
+impl ObjectStore for SnapshotStore {
+    async fn put_opts(&self, location: &Path, payload: PutPayload, opts: PutOptions) -> StoreResult<PutResult> {
+        self.writable(location)?;
+        self.inner.put_opts(location, payload, opts).await
+    }
+
+    async fn put_multipart_opts(
+        &self,
+        location: &Path,
+        opts: PutMultipartOptions,
+    ) -> StoreResult<Box<dyn MultipartUpload>> {
+        self.writable(location)?;
+        self.inner.put_multipart_opts(location, opts).await
+    }
+
+    async fn get_opts(&self, location: &Path, options: GetOptions) -> StoreResult<GetResult> {
+        let Some(e) = self.files.get(location) else { return self.inner.get_opts(location, options).await };
+        if options.head {
+            return self.inner.get_opts(location, options).await;
+        }
+        let r = match &options.range {
+            Some(r) => r.as_range(e.meta.size).map_err(|err| generic(format!("{}: {err}", e.fs_path.display())))?,
+            None => 0..e.meta.size,
+        };
+        let bytes = self.read_checked(e, r.clone()).await?;
+        Ok(GetResult {
+            payload: GetResultPayload::Stream(stream::once(async move { Ok(bytes) }).boxed()),
+            meta: e.meta.clone(),
+            range: r,
+            attributes: Attributes::default(),
+            extensions: Default::default(),
+        })
+    }
+
+    async fn get_ranges(&self, location: &Path, ranges: &[Range<u64>]) -> StoreResult<Vec<Bytes>> {
+        let Some(e) = self.files.get(location) else { return self.inner.get_ranges(location, ranges).await };
+        let mut out = Vec::with_capacity(ranges.len());
+        for r in ranges {
+            out.push(self.read_checked(e, r.clone()).await?);
+        }
+        Ok(out)
+    }
+
+    fn delete_stream(&self, locations: BoxStream<'static, StoreResult<Path>>) -> BoxStream<'static, StoreResult<Path>> {
+        let root = self.root.clone();
+        let root_path = self.root_path.clone();
+        let inner = self.inner.clone();
+        let checked = locations
+            .map(move |l| {
+                let l = l?;
+                let fs = resolve_path(&FsPath::new("/").join(l.as_ref()));
+                if l.prefix_matches(&root_path) || fs.starts_with(&root) {
+                    return Err(generic(format!("{} is inside the lake: queries never delete from it", fs.display())));
+                }
+                Ok(l)
+            })
+            .boxed();
+        inner.delete_stream(checked)
+    }
+
+    fn list(&self, prefix: Option<&Path>) -> BoxStream<'static, StoreResult<ObjectMeta>> {
+        if prefix.is_some_and(|p| self.in_lake(p)) {
+            return stream::iter(self.listed(prefix).into_iter().map(Ok)).boxed();
+        }
+        // Above or beside the lake: the file system, with the lake's folder
+        // as the snapshot.
+        let root = self.root_path.clone();
+        let committed: Vec<Path> = self.files.keys().cloned().collect();
+        self.inner
+            .list(prefix)
+            .filter(move |m| {
+                let keep = match m {
+                    Ok(m) => !m.location.prefix_matches(&root) || committed.binary_search(&m.location).is_ok(),
+                    Err(_) => true,
+                };
+                futures::future::ready(keep)
+            })
+            .boxed()
+    }
+
+    async fn list_with_delimiter(&self, prefix: Option<&Path>) -> StoreResult<ListResult> {
+        let Some(p) = prefix.filter(|p| self.in_lake(p)) else {
+            let mut r = self.inner.list_with_delimiter(prefix).await?;
+            r.objects.retain(|m| !self.in_lake(&m.location) || self.files.contains_key(&m.location));
+            return Ok(r);
+        };
+        let depth = p.parts().count();
+        let mut objects = Vec::new();
+        let mut common = std::collections::BTreeSet::new();
+        for m in self.listed(Some(p)) {
+            let parts: Vec<_> = m.location.parts().collect();
+            if parts.len() == depth + 1 {
+                objects.push(m);
+            } else if parts.len() > depth + 1 {
+                common.insert(Path::from_iter(parts[..=depth].iter().cloned()));
+            }
+        }
+        Ok(ListResult { common_prefixes: common.into_iter().collect(), objects, extensions: Default::default() })
+    }
+
+    async fn copy_opts(&self, from: &Path, to: &Path, options: CopyOptions) -> StoreResult<()> {
+        self.writable(to)?;
+        self.inner.copy_opts(from, to, options).await
+    }
+
+    async fn rename_opts(&self, from: &Path, to: &Path, options: RenameOptions) -> StoreResult<()> {
+        self.writable(from)?;
+        self.writable(to)?;
+        self.inner.rename_opts(from, to, options).await
+    }
+}
+
+/// Refuses a plan that would write into the lake's folder or define a
+/// table over it: a `COPY ... TO` or a `CREATE EXTERNAL TABLE ... LOCATION`
+/// whose target resolves (symlinks, `..`, relative to the working
+/// directory, `file://` URLs) into `lake_root`. The store refuses the
+/// writes themselves too; this says so before anything runs.
+pub fn refuse_lake_targets(plan: &datafusion::logical_expr::LogicalPlan, lake_root: &FsPath) -> Result<(), String> {
+    use datafusion::common::tree_node::{TreeNode, TreeNodeRecursion};
+    use datafusion::logical_expr::{DdlStatement, LogicalPlan};
+    let mut refused = None;
+    let _ = plan.apply(|p| {
+        let targets: Vec<(&str, &String)> = match p {
+            LogicalPlan::Copy(c) => vec![("COPY", &c.output_url)],
+            LogicalPlan::Ddl(DdlStatement::CreateExternalTable(t)) => {
+                t.locations.iter().map(|l| ("CREATE EXTERNAL TABLE", l)).collect()
+            }
+            _ => vec![],
+        };
+        for (what, url) in targets {
+            let Some(local) = local_path(url) else { continue };
+            let resolved = resolve_path(&local);
+            if resolved.starts_with(lake_root) {
+                refused = Some(format!(
+                    "{what} to {url} is refused: it is inside the lake {} (resolved: {}), which only `magma gen` writes; write outside it",
+                    lake_root.display(),
+                    resolved.display()
+                ));
+                return Ok(TreeNodeRecursion::Stop);
+            }
+        }
+        Ok(TreeNodeRecursion::Continue)
+    });
+    refused.map_or(Ok(()), Err)
+}
+
+/// The local path a URL or path names; `None` for another scheme.
+fn local_path(url: &str) -> Option<PathBuf> {
+    if let Some(rest) = url.strip_prefix("file://") {
+        return Some(PathBuf::from(rest));
+    }
+    let scheme = url.split_once("://").map(|(s, _)| s);
+    match scheme {
+        Some(s) if !s.is_empty() && s.chars().all(|c| c.is_ascii_alphanumeric() || "+-.".contains(c)) => None,
+        _ => Some(PathBuf::from(url)),
+    }
+}

@@ -759,3 +759,71 @@ pub fn files_under(dir: &Path) -> Result<Vec<PathBuf>> {
     out.sort();
     Ok(out)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn segments_cut_a_file_at_its_bounds_and_verify_names_the_bad_range() {
+        let check = |len: usize, bounds: &[u64], ends: &[u64]| {
+            let bytes: Vec<u8> = (0..len).map(|i| i as u8).collect();
+            let segs = segments_of(&bytes, bounds.iter().copied());
+            assert_eq!(segs.iter().map(|s| s.0).collect::<Vec<_>>(), ends, "{bounds:?}");
+            let f = CommitFile {
+                path: "tables/nodes/run=r/b.parquet".into(),
+                records: 1,
+                bytes: len as u64,
+                blake3: digest(&bytes),
+                segments: segs,
+            };
+            assert_eq!(f.verify(&bytes), Ok(()));
+            f
+        };
+        check(10, &[], &[10]);
+        // Out-of-range, zero and repeated bounds are dropped.
+        check(10, &[0, 4, 4, 10, 12, 7], &[4, 7, 10]);
+        let f = check(100, &[4, 40, 60], &[4, 40, 60, 100]);
+        assert_eq!(f.ranges().map(|(a, b, _)| (a, b)).collect::<Vec<_>>(), [(0, 4), (4, 40), (40, 60), (60, 100)]);
+        let mut bad: Vec<u8> = (0..100).map(|i| i as u8).collect();
+        bad[45] ^= 1;
+        assert_eq!(f.verify(&bad), Err("contents differ from the blake3 its commit recorded (bytes 40..60)".into()));
+        assert_eq!(f.verify(&bad[..99]), Err("99 bytes where its commit recorded 100".into()));
+        assert_eq!(f.table(), Some(EventKind::Node));
+    }
+
+    #[test]
+    fn paths_resolve_symlinks_and_dot_dots_before_the_lake_decides() {
+        let dir = std::env::temp_dir().join(format!("magma-resolve-{}", std::process::id()));
+        let _ = fs::remove_dir_all(&dir);
+        fs::create_dir_all(dir.join("lake/tables")).unwrap();
+        fs::create_dir_all(dir.join("elsewhere")).unwrap();
+        std::os::unix::fs::symlink(dir.join("lake/tables"), dir.join("link")).unwrap();
+        let root = fs::canonicalize(&dir).unwrap();
+        let check = |p: &str, want: &str| assert_eq!(resolve_path(&dir.join(p)), root.join(want), "{p}");
+        check("lake/tables/new/x.csv", "lake/tables/new/x.csv");
+        check("elsewhere/../lake/x", "lake/x");
+        check("link/nodes/y", "lake/tables/nodes/y");
+        check("link/../z", "lake/z");
+        // Past a name that does not exist, `..` is lexical.
+        assert_eq!(resolve_path(&dir.join("new/../../x")), root.parent().unwrap().join("x"));
+        let lake = Lake { root: dir.join("lake") };
+        assert!(lake.contains(&dir.join("link/a")));
+        assert!(lake.contains(&dir.join("elsewhere/../lake")));
+        assert!(!lake.contains(&dir.join("elsewhere/lake")));
+        assert!(!lake.contains(&dir.join("lakeside")));
+        fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_lock_file_names_its_holder() {
+        let check = |text: &str, want: Option<(u32, &str)>| {
+            assert_eq!(Holder::parse(text), want.map(|(pid, what)| Holder { pid, what: what.into() }), "{text:?}");
+        };
+        check("1234 gen --resume\n", Some((1234, "gen --resume")));
+        check("77\n", Some((77, "")));
+        check("", None);
+        check("gen", None);
+        assert!(Holder { pid: std::process::id(), what: String::new() }.alive());
+    }
+}

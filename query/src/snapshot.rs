@@ -141,40 +141,55 @@ impl SnapshotStore {
         Ok(())
     }
 
-    /// The bytes of `r` of a committed file, every segment they touch
-    /// checked (a segment not yet checked is read whole, once).
-    async fn read_checked(&self, e: &Entry, r: Range<u64>) -> StoreResult<Bytes> {
-        if r.end > e.meta.size || r.start > r.end {
-            return Err(generic(format!(
-                "{}: bytes {}..{} asked of a {}-byte file",
-                e.fs_path.display(),
-                r.start,
-                r.end,
-                e.meta.size
-            )));
-        }
-        let segs = e.overlapping(&r);
-        if segs.clone().all(|i| e.verified[i].load(Ordering::Relaxed)) {
-            return self.inner.get_ranges(&e.meta.location, std::slice::from_ref(&r)).await.map(|mut v| v.remove(0));
-        }
-        let span = e.segments[segs.start].0..e.segments[segs.end - 1].1;
-        let bytes = self.inner.get_ranges(&e.meta.location, std::slice::from_ref(&span)).await?.remove(0);
-        if bytes.len() as u64 != span.end - span.start {
-            return Err(generic(format!(
-                "{}: shorter than its commit recorded ({} bytes read of {}..{})",
-                e.fs_path.display(),
-                bytes.len(),
-                span.start,
-                span.end
-            )));
-        }
-        for i in segs {
-            if !e.verified[i].load(Ordering::Relaxed) {
-                let (a, b, _) = &e.segments[i];
-                e.check(i, &bytes[(a - span.start) as usize..(b - span.start) as usize]).map_err(generic)?;
+    /// The bytes of each of `ranges` of a committed file, every segment
+    /// they touch checked: a range over segments not yet checked is read as
+    /// those segments whole (once per session), the rest as asked; all in
+    /// one read of the file.
+    async fn read_checked(&self, e: &Entry, ranges: &[Range<u64>]) -> StoreResult<Vec<Bytes>> {
+        let mut fetch = Vec::with_capacity(ranges.len());
+        for r in ranges {
+            if r.end > e.meta.size || r.start > r.end {
+                return Err(generic(format!(
+                    "{}: bytes {}..{} asked of a {}-byte file",
+                    e.fs_path.display(),
+                    r.start,
+                    r.end,
+                    e.meta.size
+                )));
+            }
+            let segs = e.overlapping(r);
+            if segs.clone().all(|i| e.verified[i].load(Ordering::Relaxed)) {
+                fetch.push((r.clone(), None));
+            } else {
+                fetch.push((e.segments[segs.start].0..e.segments[segs.end - 1].1, Some(segs)));
             }
         }
-        Ok(bytes.slice((r.start - span.start) as usize..(r.end - span.start) as usize))
+        let spans: Vec<Range<u64>> = fetch.iter().map(|f| f.0.clone()).collect();
+        let got = self.inner.get_ranges(&e.meta.location, &spans).await?;
+        let mut out = Vec::with_capacity(ranges.len());
+        for ((r, (span, segs)), bytes) in ranges.iter().zip(fetch).zip(got) {
+            let Some(segs) = segs else {
+                out.push(bytes);
+                continue;
+            };
+            if bytes.len() as u64 != span.end - span.start {
+                return Err(generic(format!(
+                    "{}: shorter than its commit recorded ({} bytes read of {}..{})",
+                    e.fs_path.display(),
+                    bytes.len(),
+                    span.start,
+                    span.end
+                )));
+            }
+            for i in segs {
+                if !e.verified[i].load(Ordering::Relaxed) {
+                    let (a, b, _) = &e.segments[i];
+                    e.check(i, &bytes[(a - span.start) as usize..(b - span.start) as usize]).map_err(generic)?;
+                }
+            }
+            out.push(bytes.slice((r.start - span.start) as usize..(r.end - span.start) as usize));
+        }
+        Ok(out)
     }
 
     /// The committed files under `prefix` (`None`: all).
@@ -216,7 +231,7 @@ impl ObjectStore for SnapshotStore {
             Some(r) => r.as_range(e.meta.size).map_err(|err| generic(format!("{}: {err}", e.fs_path.display())))?,
             None => 0..e.meta.size,
         };
-        let bytes = self.read_checked(e, r.clone()).await?;
+        let bytes = self.read_checked(e, std::slice::from_ref(&r)).await?.remove(0);
         Ok(GetResult {
             payload: GetResultPayload::Stream(stream::once(async move { Ok(bytes) }).boxed()),
             meta: e.meta.clone(),
@@ -228,11 +243,7 @@ impl ObjectStore for SnapshotStore {
 
     async fn get_ranges(&self, location: &Path, ranges: &[Range<u64>]) -> StoreResult<Vec<Bytes>> {
         let Some(e) = self.files.get(location) else { return self.inner.get_ranges(location, ranges).await };
-        let mut out = Vec::with_capacity(ranges.len());
-        for r in ranges {
-            out.push(self.read_checked(e, r.clone()).await?);
-        }
-        Ok(out)
+        self.read_checked(e, ranges).await
     }
 
     fn delete_stream(&self, locations: BoxStream<'static, StoreResult<Path>>) -> BoxStream<'static, StoreResult<Path>> {
@@ -347,5 +358,44 @@ fn local_path(url: &str) -> Option<PathBuf> {
     match scheme {
         Some(s) if !s.is_empty() && s.chars().all(|c| c.is_ascii_alphanumeric() || "+-.".contains(c)) => None,
         _ => Some(PathBuf::from(url)),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_range_touches_the_segments_it_overlaps() {
+        let e = Entry {
+            meta: ObjectMeta {
+                location: Path::from("x"),
+                last_modified: Default::default(),
+                size: 100,
+                e_tag: None,
+                version: None,
+            },
+            fs_path: PathBuf::from("/x"),
+            segments: vec![(0, 4, String::new()), (4, 40, String::new()), (40, 100, String::new())],
+            whole: None,
+            verified: (0..3).map(|_| AtomicBool::new(false)).collect(),
+        };
+        let check = |r: Range<u64>, want: Range<usize>| assert_eq!(e.overlapping(&r), want, "{r:?}");
+        check(0..4, 0..1);
+        check(4..40, 1..2);
+        check(3..5, 0..2);
+        check(92..100, 2..3);
+        check(0..100, 0..3);
+        check(10..10, 1..2);
+        check(100..100, 3..3);
+    }
+
+    #[test]
+    fn write_targets_are_local_paths_unless_another_scheme() {
+        let check = |url: &str, want: Option<&str>| assert_eq!(local_path(url), want.map(PathBuf::from), "{url}");
+        check("file:///lake/x.csv", Some("/lake/x.csv"));
+        check("/lake/x.csv", Some("/lake/x.csv"));
+        check("rel/x.csv", Some("rel/x.csv"));
+        check("s3://bucket/x.csv", None);
     }
 }

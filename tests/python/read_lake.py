@@ -3,7 +3,9 @@
 Usage: python read_lake.py LAKE
 Prints JSON: per MCAP file, messages per topic (official `mcap` reader);
 per table, row counts and distinct runs from DuckDB, pyarrow and Polars,
-each reading the Hive-partitioned Parquet directly.
+each reading the Hive-partitioned Parquet directly, and from DuckDB and
+Polars reading exactly the files the commit records name (what README
+tells an outside reader to do to see the committed snapshot).
 """
 import glob
 import json
@@ -31,6 +33,13 @@ def main(lake):
                 topics[channel.topic] = topics.get(channel.topic, 0) + 1
         out["mcap"][os.path.relpath(path, lake)] = topics
     con = duckdb.connect()
+    committed = {}
+    for record in sorted(glob.glob(os.path.join(lake, "runs", "*", "commits", "*.json"))):
+        with open(record) as f:
+            for entry in json.load(f)["files"]:
+                parts = entry["path"].split("/")
+                if parts[0] == "tables":
+                    committed.setdefault(parts[1], []).append(os.path.join(lake, entry["path"]))
     for tdir in sorted(glob.glob(os.path.join(lake, "tables", "*"))):
         table = os.path.basename(tdir)
         files = os.path.join(tdir, "*", "*.parquet")
@@ -45,7 +54,14 @@ def main(lake):
         pl_df = pl.scan_parquet(os.path.join(tdir, "**", "*.parquet"), hive_partitioning=True).select(
             pl.len().alias("n"), pl.col("run").n_unique().alias("runs")
         ).collect()
+        files = committed.get(table, [])
+        (n_committed,) = con.execute(
+            "select count(*) from read_parquet(?, hive_partitioning=true)", [files]
+        ).fetchone()
+        pl_committed = pl.scan_parquet(files, hive_partitioning=True).select(pl.len()).collect().item()
         out["tables"][table] = {
+            "duckdb_committed": n_committed,
+            "polars_committed": pl_committed,
             "duckdb": n,
             "duckdb_runs": runs,
             "pyarrow": pa_rows,

@@ -1,9 +1,12 @@
 //! The lake reads without glue in the tools users have: the official Python
 //! `mcap` reader opens every MCAP file and counts the same messages, and
 //! DuckDB, pyarrow and Polars read every table, Hive partition `run`
-//! included, with the same row counts as the commit records. The packages
-//! are installed, pinned, by `scripts/setup.sh`; without them the test says
-//! it is skipped.
+//! included, with the same row counts as the commit records. A batch in
+//! progress (in its run's staging folder) is invisible to them; a batch
+//! killed between its renames and its commit record is seen by a glob and
+//! not by a reader of the files the commit records name, as README says.
+//! The packages are installed, pinned, by `scripts/setup.sh`; without them
+//! the test says it is skipped.
 
 use std::collections::BTreeMap;
 use std::process::Command;
@@ -48,6 +51,19 @@ fn duckdb_pyarrow_polars_and_mcap_read_the_lake() {
     let Some(python) = python_or_skip("requirements.txt", "duckdb_pyarrow_polars_and_mcap_read_the_lake") else {
         return;
     };
+    // A batch being written: its files in the run's staging folder.
+    let staging = lake.staging_dir("a", "batch-000009");
+    std::fs::create_dir_all(&staging).unwrap();
+    for (from, to) in [
+        ("tables/nodes/run=a/batch-000000.parquet", "nodes.parquet"),
+        ("runs/a/log/batch-000000.mcap", "batch-000009.mcap"),
+    ] {
+        std::fs::copy(dir.join(from), staging.join(to)).unwrap();
+    }
+    // A batch killed after renaming a file into place, before its commit.
+    let killed = dir.join("tables/transitions/run=b/batch-000008.parquet");
+    std::fs::copy(dir.join("tables/transitions/run=b/batch-000000.parquet"), &killed).unwrap();
+    let killed_rows = magma_ingest::parquet_out::count_rows(&killed).unwrap();
     let out = Command::new(&python).arg(workspace_root().join("tests/python/read_lake.py")).arg(&dir).output().unwrap();
     assert!(out.status.success(), "read_lake.py failed:\n{}", String::from_utf8_lossy(&out.stderr));
     let got: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
@@ -59,7 +75,11 @@ fn duckdb_pyarrow_polars_and_mcap_read_the_lake() {
     assert_eq!(tables.len(), want_rows.len(), "{tables:?}");
     for (t, n) in &want_rows {
         let g = &tables[t];
+        let globbed = if t == "transitions" { n + killed_rows } else { *n };
         for engine in ["duckdb", "pyarrow", "polars"] {
+            assert_eq!(g[engine].as_u64(), Some(globbed), "{engine} on {t}: {g}");
+        }
+        for engine in ["duckdb_committed", "polars_committed"] {
             assert_eq!(g[engine].as_u64(), Some(*n), "{engine} on {t}: {g}");
         }
         assert_eq!(g["duckdb_runs"].as_u64(), Some(2), "{t}: {g}");

@@ -645,6 +645,14 @@ impl Lake {
             removed.extend(files_under(&staging)?);
             fs::remove_dir_all(&staging).at(&staging)?;
         }
+        // Temporary files of the run's own records (run.json, eval.json).
+        for e in fs::read_dir(self.run_dir(run)).at(&self.run_dir(run))? {
+            let p = e.at(&self.run_dir(run))?.path();
+            if p.is_file() && p.file_name().is_some_and(|n| n.to_string_lossy().starts_with(TMP_PREFIX)) {
+                fs::remove_file(&p).at(&p)?;
+                removed.push(p);
+            }
+        }
         let mut dirs = vec![self.log_dir(run), self.commits_dir(run)];
         dirs.extend(self.table_dirs(run));
         for d in dirs {

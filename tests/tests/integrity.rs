@@ -539,6 +539,7 @@ fn stray_files_are_ignored_by_readers_reported_and_repaired() {
     .unwrap();
     std::fs::copy(lake.join("runs/r/log/batch-000001.mcap"), lake.join("runs/r/log/batch-000008.mcap")).unwrap();
     std::fs::write(lake.join("runs/r/commits/.tmp-batch-000008.json"), "{").unwrap();
+    std::fs::write(lake.join("runs/r/.tmp-run.json"), "{").unwrap();
     std::fs::write(lake.join("runs/r/writer.lock"), "999999999 gen\n").unwrap();
     // A partition of no run.
     std::fs::create_dir_all(lake.join("tables/nodes/run=gone")).unwrap();
@@ -558,6 +559,7 @@ fn stray_files_are_ignored_by_readers_reported_and_repaired() {
         "tables/transitions/run=r/batch-000008.parquet",
         "runs/r/log/batch-000008.mcap",
         "runs/r/commits/.tmp-batch-000008.json",
+        "runs/r/.tmp-run.json",
         "tables/nodes/run=gone/batch-000000.parquet",
     ] {
         assert!(c.stdout.contains(&format!("stray: {f}")), "{f} not reported: {}", c.stdout);

@@ -432,12 +432,12 @@ fn regressions() {
     // A commit record: another task, another batch name.
     let record = lake.abs("runs/r/commits/batch-000000.json");
     let text = std::fs::read_to_string(&record).unwrap();
-    let tasks = text.replacen("\"tasks\": [\n    0,\n    1\n  ]", "\"tasks\": [\n    0,\n    3\n  ]", 1);
+    let tasks = text.replacen("\"tasks\":[0,1]", "\"tasks\":[0,3]", 1);
     assert_ne!(tasks, text);
     std::fs::write(&record, tasks).unwrap();
     let c = check(&lake).unwrap();
     assert!(c.problems.iter().any(|p| p.contains("batch-000000.json: lists tasks {0, 3}, its log")), "{:?}", c.problems);
-    std::fs::write(&record, text.replacen("\"batch\": \"batch-000000\"", "\"batch\": \"batch-000001\"", 1)).unwrap();
+    std::fs::write(&record, text.replacen("\"batch\":\"batch-000000\"", "\"batch\":\"batch-000001\"", 1)).unwrap();
     let e = lake.commits("r").unwrap_err().to_string();
     assert!(e.contains("batch-000000.json: names batch \"batch-000001\""), "{e}");
     std::fs::write(&record, text).unwrap();

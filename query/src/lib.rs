@@ -12,6 +12,7 @@ pub mod metrics;
 pub mod reproduce;
 pub mod report;
 pub mod session;
+pub mod snapshot;
 pub mod views;
 
 pub use error::{Error, Result};

@@ -19,11 +19,15 @@ use serde::{Deserialize, Serialize};
 /// state hash (2026-12-16) and the transitions' `action_digest` column. 3:
 /// the `chat_messages` table, logged once per message, which model calls
 /// name by id (`model_calls.messages`) instead of carrying their chat; the
-/// tasks' `tools`. 4 (the Table 2 protocol, 2026-12-17): the stage budget's
-/// recovery allowance (`replay::RECOVERY_ALLOWANCE`, so state hashes of
-/// perturbed stages change), the `repair_steps` table and the `coach_repair`
-/// role (AutoTraj's one-call repair), `no-coach` as Best-of-N with the
-/// small policy.
+/// tasks' `tools`. 4 (2026-12-17): the Table 2 protocol — the stage
+/// budget's recovery allowance (`replay::RECOVERY_ALLOWANCE`, so state
+/// hashes of perturbed stages change), the `repair_steps` table and the
+/// `coach_repair` role (AutoTraj's one-call repair), `no-coach` as
+/// Best-of-N with the small policy — and the lake's integrity: commit
+/// records hold, beside each file's blake3, the hashes of a Parquet file's
+/// segments (column chunks, footer) that readers check as they read,
+/// written as one JSON line; batches are written in the run's `staging/`
+/// folder, outside every folder a reader lists; the run's `writer.lock`.
 pub const FORMAT_VERSION: u32 = 4;
 
 /// The seven scenarios of the paper's Appendix "Scenario Definitions".

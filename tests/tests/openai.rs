@@ -581,7 +581,9 @@ fn smoke_with_a_real_small_model() {
 fn a_served_run_exports_the_chat_its_policy_was_sent() {
     let (_stub, lake, _) = served_rollout_run("served-export");
     let l = lake.to_str().unwrap();
-    let out = lake.join("sft");
+    // Outside the lake: the read path never writes into it.
+    let out = lake.with_extension("sft");
+    let _ = std::fs::remove_dir_all(&out);
     let r = magma(&["export", "sft", "--lake", l, "--run", "p", "--out", out.to_str().unwrap(), "--format", "jsonl"]);
     assert_eq!(r.code, 0, "{r:?}");
     let bytes = std::fs::read(out.join("data/train-00000-of-00001.jsonl.zst")).unwrap();
@@ -604,6 +606,7 @@ fn a_served_run_exports_the_chat_its_policy_was_sent() {
         checked += 1;
     }
     assert!(checked >= 5, "{checked} of {} rows have a prompt call", rows.len());
+    let _ = std::fs::remove_dir_all(&out);
 }
 
 /// A port on loopback with nothing listening: every connection is refused.

@@ -484,14 +484,7 @@ fn run(cli: Cli) -> Result<()> {
                 bail!("node {node}: replayed hash {} differs from the logged {}", s.replayed_hash, s.node.state_hash);
             }
             if json {
-                let v = serde_json::json!({
-                    "node": s.node,
-                    "state_hash": s.replayed_hash,
-                    "observation": s.observation,
-                    "history": s.history,
-                    "privileged": s.world.latent(),
-                });
-                println!("{}", serde_json::to_string_pretty(&v)?);
+                println!("{}", serde_json::to_string_pretty(&s.to_json())?);
             } else {
                 println!(
                     "node {} (task {}, stage {}, depth {}, origin {})",

@@ -32,7 +32,7 @@ pub struct TaskLog {
 }
 
 impl TaskLog {
-    pub(crate) fn from_events(path: &std::path::Path, task: u32, events: Vec<(u64, Event)>) -> Result<TaskLog> {
+    pub fn from_events(path: &std::path::Path, task: u32, events: Vec<(u64, Event)>) -> Result<TaskLog> {
         let mut spec = None;
         let mut nodes = BTreeMap::new();
         let mut transitions = BTreeMap::new();
@@ -73,7 +73,7 @@ impl TaskLog {
     }
 
     /// The observation with its instruction as the policy read it.
-    fn as_read(&self, mut obs: Observation) -> Observation {
+    pub fn as_read(&self, mut obs: Observation) -> Observation {
         if let ObservationEvent::Instruction { stage, text } = &mut obs.event
             && let Some(t) = self.instructions.get(stage)
         {
@@ -142,24 +142,241 @@ pub struct NodeState {
     /// The chat the policy saw in this state.
     pub history: Vec<ChatMessage>,
     pub replayed_hash: String,
+    /// With `TaskReplay::checking_path`: the first state on the path from
+    /// the root to this one (itself included) whose replayed hash differs
+    /// from the logged one.
+    pub path_mismatch: Option<u64>,
+}
+
+impl NodeState {
+    /// What `magma replay state --json` prints and SQL's `replay_state`
+    /// returns: the node as logged, the replayed state hash, the
+    /// observation, the chat the policy saw, and the privileged state.
+    pub fn to_json(&self) -> serde_json::Value {
+        serde_json::json!({
+            "node": self.node,
+            "state_hash": self.replayed_hash,
+            "observation": self.observation,
+            "history": self.history,
+            "privileged": self.world.latent(),
+        })
+    }
+}
+
+/// The messages a path appended, as a list shared with the path's prefix:
+/// each rebuilt state holds only what its own step appended.
+struct Chat {
+    messages: Vec<ChatMessage>,
+    before: Option<Arc<Chat>>,
+}
+
+fn flatten(chat: &Option<Arc<Chat>>) -> Vec<ChatMessage> {
+    let mut parts = Vec::new();
+    let mut cur = chat.as_deref();
+    while let Some(c) = cur {
+        parts.push(&c.messages);
+        cur = c.before.as_deref();
+    }
+    parts.into_iter().rev().flatten().cloned().collect()
+}
+
+/// One state a `TaskReplay` rebuilt, kept for its descendants.
+struct Reached {
+    world: World,
+    /// Actions from the root.
+    depth: u32,
+    /// The observation and chat, when the replay rebuilds the chat.
+    observation: Option<Observation>,
+    chat: Option<Arc<Chat>>,
+    path_mismatch: Option<u64>,
+}
+
+/// Replays many nodes of one task. Every state rebuilt on the way is kept
+/// (a checkpoint at every state, `CHECKPOINT_EVERY` = 1), so each node
+/// restores the deepest state already rebuilt on its path and folds only
+/// the actions below it: the nodes of a tree cost about one transition
+/// each, not their depth.
+pub struct TaskReplay<'a> {
+    log: &'a TaskLog,
+    run: String,
+    tools: Vec<magma_schemas::ToolSpec>,
+    reached: BTreeMap<u64, Reached>,
+    chat: bool,
+    check_path: bool,
+}
+
+impl<'a> TaskReplay<'a> {
+    /// A replay of `log`, a task of `run`, that rebuilds observations and chats.
+    pub fn new(log: &'a TaskLog, run: &str) -> TaskReplay<'a> {
+        let tools = log.spec.surface_tools();
+        TaskReplay { log, run: run.to_string(), tools, reached: BTreeMap::new(), chat: true, check_path: false }
+    }
+
+    /// Worlds only (`hash`): no observation or chat is rebuilt.
+    pub fn worlds_only(mut self) -> TaskReplay<'a> {
+        self.chat = false;
+        self
+    }
+
+    /// Compares the replayed hash of every state on the way with the logged
+    /// one (`NodeState::path_mismatch`).
+    pub fn checking_path(mut self) -> TaskReplay<'a> {
+        self.check_path = true;
+        self
+    }
+
+    pub fn log(&self) -> &TaskLog {
+        self.log
+    }
+
+    fn logged(&self, node: u64) -> Result<&'a Node> {
+        self.log.nodes.get(&node).ok_or_else(|| Error::Usage(format!("run {:?} has no node {node}", self.run)))
+    }
+
+    fn mismatch(&self, id: u64, world: &World, before: Option<u64>) -> Option<u64> {
+        if before.is_some() || !self.check_path {
+            return before;
+        }
+        (self.log.nodes.get(&id).map(|n| n.state_hash.as_str()) != Some(world.hash().hex().as_str())).then_some(id)
+    }
+
+    /// Rebuilds `node` and every state above it not rebuilt yet.
+    fn reach(&mut self, node: u64) -> Result<&Reached> {
+        self.logged(node)?;
+        // Up from the node to the deepest state already rebuilt, or the root.
+        let mut chain = Vec::new();
+        let mut cur = node;
+        while !self.reached.contains_key(&cur) {
+            match self.log.transitions.get(&cur) {
+                Some(t) => {
+                    chain.push(t);
+                    cur = t.node;
+                    if chain.len() > self.log.nodes.len() {
+                        return Err(Error::Usage(format!("node {node}: the logged parents form a cycle")));
+                    }
+                }
+                None => {
+                    let world = World::new(self.log.spec.clone());
+                    let (observation, chat) = if self.chat {
+                        let obs = self.log.as_read(world.instruction_observation());
+                        let messages = root_messages(&self.tools, &obs);
+                        (Some(obs), Some(Arc::new(Chat { messages, before: None })))
+                    } else {
+                        (None, None)
+                    };
+                    let path_mismatch = self.mismatch(cur, &world, None);
+                    self.reached.insert(cur, Reached { world, depth: 0, observation, chat, path_mismatch });
+                    break;
+                }
+            }
+        }
+        for t in chain.into_iter().rev() {
+            let at = &self.reached[&t.node];
+            let mut world = at.world.clone();
+            let outcome = world.step(&t.action);
+            let (observation, chat) = if self.chat {
+                let obs = self.log.as_read(world.observation_after(&outcome));
+                let messages = step_messages(&t.action, &t.raw, at.depth, &obs, outcome.closed.is_some());
+                (Some(obs), Some(Arc::new(Chat { messages, before: at.chat.clone() })))
+            } else {
+                (None, None)
+            };
+            let depth = at.depth + 1;
+            let path_mismatch = self.mismatch(t.child, &world, at.path_mismatch);
+            self.reached.insert(t.child, Reached { world, depth, observation, chat, path_mismatch });
+        }
+        Ok(&self.reached[&node])
+    }
+
+    /// The replayed state hash of `node`.
+    pub fn hash(&mut self, node: u64) -> Result<String> {
+        Ok(self.reach(node)?.world.hash().hex())
+    }
+
+    /// `node`'s state: world, observation, chat and hash.
+    pub fn state(&mut self, node: u64) -> Result<NodeState> {
+        if !self.chat {
+            return Err(Error::Usage("a worlds-only replay rebuilds no chat".into()));
+        }
+        let n = self.logged(node)?.clone();
+        let r = self.reach(node)?;
+        Ok(NodeState {
+            node: n,
+            world: r.world.clone(),
+            observation: r.observation.clone().expect("a replay with chats keeps observations"),
+            history: flatten(&r.chat),
+            replayed_hash: r.world.hash().hex(),
+            path_mismatch: r.path_mismatch,
+        })
+    }
 }
 
 /// Rebuilds node `node` of `run`.
 pub fn node_state(lake: &Lake, run: &str, node: u64) -> Result<NodeState> {
     lake.require_run(run)?;
-    let task = task_of_id(node);
-    let log = task_log(lake, run, task)?;
-    let n = log.nodes.get(&node).cloned().ok_or_else(|| Error::Usage(format!("run {run:?} has no node {node}")))?;
-    let mut world = World::new(log.spec.clone());
-    let mut observation = log.as_read(world.instruction_observation());
-    let mut history = root_messages(&log.spec.surface_tools(), &observation);
-    for (i, t) in log.path(node)?.into_iter().enumerate() {
-        let out = world.step(&t.action);
-        observation = log.as_read(world.observation_after(&out));
-        history.extend(step_messages(&t.action, &t.raw, i as u32, &observation, out.closed.is_some()));
+    let log = task_log(lake, run, task_of_id(node))?;
+    TaskReplay::new(&log, run).state(node)
+}
+
+/// `f` over many nodes: `(run, node)` pairs grouped by task, each task's
+/// log read once and its nodes replayed by one `TaskReplay` (made by
+/// `replay` from the log), tasks in parallel on rayon's pool. The results
+/// come back in the order of `nodes`; on failure, the error of the first
+/// node (in that order) that failed.
+pub fn replay_each<T, R, F>(lake: &Lake, nodes: &[(&str, u64)], replay: R, f: F) -> Result<Vec<T>>
+where
+    T: Send,
+    R: for<'l> Fn(TaskReplay<'l>) -> TaskReplay<'l> + Sync,
+    F: for<'l> Fn(&mut TaskReplay<'l>, u64) -> Result<T> + Sync,
+{
+    use rayon::prelude::*;
+    let mut by_task: BTreeMap<(&str, u32), Vec<usize>> = BTreeMap::new();
+    for (i, &(run, node)) in nodes.iter().enumerate() {
+        by_task.entry((run, task_of_id(node))).or_default().push(i);
     }
-    let replayed_hash = world.hash().hex();
-    Ok(NodeState { node: n, world, observation, history, replayed_hash })
+    let runs: std::collections::BTreeSet<&str> = nodes.iter().map(|&(r, _)| r).collect();
+    for run in runs {
+        lake.require_run(run)?;
+    }
+    let groups: Vec<((&str, u32), Vec<usize>)> = by_task.into_iter().collect();
+    let done: Vec<Vec<(usize, Result<T>)>> = groups
+        .into_par_iter()
+        .map(|((run, task), rows)| {
+            let log = match task_log(lake, run, task) {
+                Ok(l) => l,
+                // A task with no committed batch has none of its nodes.
+                Err(Error::Usage(_)) => {
+                    let i = rows[0];
+                    return vec![(i, Err(Error::Usage(format!("run {run:?} has no node {}", nodes[i].1))))];
+                }
+                Err(e) => return vec![(rows[0], Err(e))],
+            };
+            let mut r = replay(TaskReplay::new(&log, run));
+            let mut out = Vec::with_capacity(rows.len());
+            for i in rows {
+                let res = f(&mut r, nodes[i].1);
+                let failed = res.is_err();
+                out.push((i, res));
+                if failed {
+                    break;
+                }
+            }
+            out
+        })
+        .collect();
+    let mut slots: Vec<Option<T>> = (0..nodes.len()).map(|_| None).collect();
+    let mut first_error: Option<(usize, Error)> = None;
+    for (i, res) in done.into_iter().flatten() {
+        match res {
+            Ok(v) => slots[i] = Some(v),
+            Err(e) if first_error.as_ref().is_none_or(|(j, _)| i < *j) => first_error = Some((i, e)),
+            Err(_) => {}
+        }
+    }
+    if let Some((_, e)) = first_error {
+        return Err(e);
+    }
+    Ok(slots.into_iter().map(|v| v.expect("every node replayed")).collect())
 }
 
 /// Outcome of `replay verify`.

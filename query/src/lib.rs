@@ -8,6 +8,7 @@ pub mod error;
 pub mod export;
 pub mod format;
 pub mod metrics;
+pub mod replay_fn;
 pub mod session;
 pub mod views;
 

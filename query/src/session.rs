@@ -169,6 +169,7 @@ impl LakeSession {
         for kind in EventKind::ALL {
             session.register(kind)?;
         }
+        crate::replay_fn::register(&session.ctx, &session.lake);
         for (name, sql) in VIEWS {
             let create = format!("CREATE VIEW {name} AS\n{sql}");
             session

@@ -108,14 +108,22 @@ enum Command {
         /// Draw no stage perturbations (the no-injection ablation).
         #[arg(long)]
         no_injection: bool,
-        /// Re-execute from the lake: rebuild each --from-node state of the existing run --run by
-        /// replay, expand it with the run's policy and coach, and commit the new branches as a new
-        /// batch of the same run. The same nodes and --branching again add nothing.
-        #[arg(long, requires = "from_node", conflicts_with_all = ["collector", "plan", "tasks", "resume", "batch_tasks"])]
+        /// Re-execute from the lake: rebuild each --from-node state (or each node --from-sql
+        /// returns) of the existing run --run by replay, expand it with the run's policy and coach,
+        /// and commit the new branches as a new batch of the same run. The same nodes (or query)
+        /// and --branching again add nothing.
+        #[arg(long, requires = "from", conflicts_with_all = ["collector", "plan", "tasks", "resume", "batch_tasks"])]
         extend: bool,
         /// A node id to expand (with --extend); repeatable.
-        #[arg(long, value_name = "ID", requires = "extend")]
+        #[arg(long, value_name = "ID", requires = "extend", group = "from")]
         from_node: Vec<u64>,
+        /// A query whose `node` column (and `run`, when the lake has several runs) names the nodes
+        /// to expand (with --extend), e.g. "SELECT run, child AS node FROM transitions WHERE ...".
+        #[arg(long, value_name = "SQL", requires = "extend", group = "from")]
+        from_sql: Option<String>,
+        /// --from-sql with the query read from FILE.
+        #[arg(long, value_name = "FILE", requires = "extend", group = "from")]
+        from_sql_file: Option<PathBuf>,
         /// SimUser: template (built in) or openai:<base-url>#<model>.
         #[arg(long, default_value = "template")]
         simuser: String,
@@ -372,14 +380,22 @@ fn run(cli: Cli) -> Result<()> {
             no_injection,
             extend,
             from_node,
+            from_sql,
+            from_sql_file,
             simuser,
             concurrency,
             batch_tasks,
         } => {
             if extend {
-                let lake = Lake::open(&lake)?;
                 let t0 = Instant::now();
-                let r = magma_ingest::extend::extend(&lake, &run, &from_node, branching)?;
+                let sql = match from_sql_file {
+                    Some(f) => Some(std::fs::read_to_string(&f).with_context(|| format!("reading {}", f.display()))?),
+                    None => from_sql,
+                };
+                let r = match sql {
+                    Some(sql) => magma_query::extend_sql::extend_from_sql(&lake, &run, &sql, branching)?,
+                    None => magma_ingest::extend::extend(&Lake::open(&lake)?, &run, &from_node, branching)?,
+                };
                 if r.already {
                     println!("run {run}: extension {} is already committed; nothing added", r.batch);
                 } else {

@@ -21,7 +21,9 @@
 //! batch digest) instead of (run seed, node), so they are new samples, not
 //! the logged ones; every later draw is seeded from the new node ids as in
 //! any run. Extending again with the same nodes and `B` finds the batch
-//! committed and adds nothing.
+//! committed and adds nothing. `--from-sql` names its batch by the query's
+//! text instead (`Source::Query`): the branches it adds may match the query
+//! too, so the same query again must not chase them.
 //!
 //! Everything is checked before anything is written: an unknown run, an
 //! unknown node or a node whose task is finished is a usage error.
@@ -130,10 +132,29 @@ fn path_to(log: &TaskLog, node: u64) -> Result<(Vec<LoggedStep>, NodeRef)> {
     Ok((steps, at))
 }
 
+/// Where an extension's nodes come from. The batch is named by it, so the
+/// same source and `B` again add nothing.
+pub enum Source<'a> {
+    /// Node ids given one by one (`--from-node`): named by the sorted ids.
+    Nodes(&'a [u64]),
+    /// The nodes a query returns (`--from-sql`): named by the query's text,
+    /// since a query's answer may grow with the branches it adds. `nodes`
+    /// runs it, and only when that extension is not committed yet.
+    Query { sql: &'a str, nodes: &'a dyn Fn() -> Result<Vec<u64>> },
+}
+
 /// The batch an extension writes: a function of its arguments alone.
 pub fn extension_batch(nodes: &[u64], branching: u32) -> (String, u64) {
-    let args = canonical_json(&json!({ "from_nodes": nodes, "branching": branching }));
-    let digest = blake3::hash(args.as_bytes());
+    batch_named(&json!({ "from_nodes": nodes, "branching": branching }))
+}
+
+/// The batch of the extension by the nodes query `sql` returns.
+pub fn query_extension_batch(sql: &str, branching: u32) -> (String, u64) {
+    batch_named(&json!({ "from_sql": sql, "branching": branching }))
+}
+
+fn batch_named(args: &Value) -> (String, u64) {
+    let digest = blake3::hash(canonical_json(args).as_bytes());
     let b = digest.as_bytes();
     let marker = u64::from_le_bytes(b[..8].try_into().expect("8 bytes"));
     (format!("extend-{}", &digest.to_hex()[..16]), marker)
@@ -146,6 +167,11 @@ fn config_str<'a>(config: &'a Value, key: &str, run: &str) -> Result<&'a str> {
 /// `gen --extend`: expands `from` (node ids of `run`) with `branching`
 /// samples (default: the run's) and commits the new branches as one batch.
 pub fn extend(lake: &Lake, run: &str, from: &[u64], branching: Option<u32>) -> Result<Extended> {
+    extend_from(lake, run, Source::Nodes(from), branching)
+}
+
+/// `extend` of the nodes `source` names.
+pub fn extend_from(lake: &Lake, run: &str, source: Source, branching: Option<u32>) -> Result<Extended> {
     let config = lake.read_run_config(run)?;
     let collector = config_str(&config, "collector", run)?.to_string();
     let policy = parse_policy(config_str(&config, "policy", run)?)?;
@@ -155,15 +181,25 @@ pub fn extend(lake: &Lake, run: &str, from: &[u64], branching: Option<u32>) -> R
     if b == 0 || b > BRANCHING_MAX {
         return Err(Error::Usage(format!("--branching must be 1..={BRANCHING_MAX}, got {b}")));
     }
-    if from.is_empty() {
-        return Err(Error::Usage("--extend needs at least one --from-node ID".into()));
-    }
-    let nodes: Vec<u64> = from.iter().copied().collect::<BTreeSet<u64>>().into_iter().collect();
-    let (batch, marker) = extension_batch(&nodes, b);
+    let sorted = |from: &[u64]| from.iter().copied().collect::<BTreeSet<u64>>().into_iter().collect::<Vec<u64>>();
+    let (batch, marker) = match &source {
+        Source::Nodes([]) => {
+            return Err(Error::Usage("--extend needs at least one --from-node ID".into()));
+        }
+        Source::Nodes(from) => extension_batch(&sorted(from), b),
+        Source::Query { sql, .. } => query_extension_batch(sql, b),
+    };
     let mut out = Extended { batch: batch.clone(), ..Extended::default() };
     if lake.commits(run)?.iter().any(|c| c.batch == batch) {
         out.already = true;
         return Ok(out);
+    }
+    let nodes = match source {
+        Source::Nodes(from) => sorted(from),
+        Source::Query { nodes, .. } => sorted(&nodes()?),
+    };
+    if nodes.is_empty() {
+        return Err(Error::Usage("the query returned no nodes: nothing to extend".into()));
     }
     // Check every node before writing anything.
     let mut by_task: BTreeMap<u32, Vec<u64>> = BTreeMap::new();

@@ -6,6 +6,7 @@
 
 pub mod error;
 pub mod export;
+pub mod extend_sql;
 pub mod format;
 pub mod metrics;
 pub mod replay_fn;

@@ -242,6 +242,17 @@ enum ExportCommand {
         #[arg(long, value_name = "N", default_value_t = magma_query::export::SHARD_ROWS_DEFAULT)]
         shard_rows: usize,
     },
+    /// Trace every row of an exported dataset (Parquet or JSONL shards and its card) back to the
+    /// lake: lineage ids, prompt and completion against replay, state hashes along the path,
+    /// rollouts and successes against subtree_success, the card's counts. One summary line;
+    /// exits non-zero naming the first bad row and the check it failed.
+    Verify {
+        #[arg(long, value_name = "DIR")]
+        lake: PathBuf,
+        /// The exported dataset (the directory holding README.md and data/).
+        #[arg(long, value_name = "DIR")]
+        dataset: PathBuf,
+    },
 }
 
 #[derive(Subcommand)]
@@ -356,6 +367,16 @@ fn run(cli: Cli) -> Result<()> {
                 println!("  {}", f.display());
             }
             Ok(())
+        }
+        Command::Export { command: ExportCommand::Verify { lake, dataset } } => {
+            let session = LakeSession::open(&lake, &SessionOptions::default())?;
+            let v = magma_query::export_verify::verify_export(&session, &dataset)?;
+            println!("{}", v.summary());
+            match (&v.first, &v.card) {
+                (Some(f), _) => bail!("{f}"),
+                (None, Some(card)) => bail!("the dataset card: {card}"),
+                (None, None) => Ok(()),
+            }
         }
         Command::Metrics { lake, runs, memory_limit } => {
             let mut opts = SessionOptions::default();

@@ -6,6 +6,7 @@
 
 pub mod error;
 pub mod export;
+pub mod export_verify;
 pub mod extend_sql;
 pub mod format;
 pub mod metrics;

@@ -23,12 +23,16 @@
 //!   layout, and its row and shard counts and per (scenario, origin,
 //!   source) table equal the rows'.
 //!
-//! Tasks are checked in parallel; the result names the first bad row (in
-//! shard order) and the first check it failed.
+//! Two passes over the shards keep memory to a chunk of rows: the first
+//! reads the light columns (the edges, whose `subtree_success` rows one
+//! query fetches, and the card's counts), the second checks the rows chunk
+//! by chunk, each chunk's tasks in parallel (a task's log read once per
+//! chunk). The result names the first bad row (in shard order) and the
+//! first check it failed.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::fs;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::Arc;
 
 use arrow::array::{Int64Array, RecordBatch, StringArray};
@@ -189,43 +193,92 @@ fn files_under(dir: &Path) -> Result<Vec<String>> {
     Ok(out)
 }
 
-/// The rows of one shard as JSON objects, column names as keys.
-fn read_shard(path: &Path) -> Result<Vec<serde_json::Map<String, Value>>> {
-    let name = path.to_string_lossy();
-    let values: Vec<Value> = if name.ends_with(".parquet") {
-        let f = fs::File::open(path).map_err(|e| io(path, e))?;
-        let reader = ParquetRecordBatchReaderBuilder::try_new(f).and_then(|b| b.build()).map_err(|e| io(path, e))?;
-        let mut buf = Vec::new();
-        {
-            let mut w = arrow::json::WriterBuilder::new()
-                .with_explicit_nulls(true)
-                .build::<_, arrow::json::writer::JsonArray>(&mut buf);
-            for batch in reader {
-                w.write(&batch.map_err(|e| io(path, e))?).map_err(|e| io(path, e))?;
-            }
-            w.finish().map_err(|e| io(path, e))?;
-        }
-        if buf.is_empty() { vec![] } else { serde_json::from_slice(&buf).map_err(|e| io(path, e))? }
-    } else if name.ends_with(".jsonl.zst") || name.ends_with(".jsonl") {
-        let bytes = fs::read(path).map_err(|e| io(path, e))?;
-        let text = if name.ends_with(".zst") { zstd::decode_all(&bytes[..]).map_err(|e| io(path, e))? } else { bytes };
-        let text = String::from_utf8(text).map_err(|e| io(path, e))?;
-        let mut out = Vec::new();
-        for (i, l) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
-            out.push(serde_json::from_str(l).map_err(|e| io(path, format!("line {}: {e}", i + 1)))?);
-        }
-        out
-    } else {
-        return Err(Error::Usage(format!("{}: not a Parquet or JSON lines shard", path.display())));
-    };
+/// Rows per chunk of a shard: the unit the rows are checked in, so memory
+/// holds a chunk's rows (prompts included), not the dataset's.
+const CHUNK_ROWS: usize = 2048;
+
+fn objects(path: &Path, values: Vec<Value>, first: usize) -> Result<Vec<serde_json::Map<String, Value>>> {
     values
         .into_iter()
         .enumerate()
         .map(|(i, v)| match v {
             Value::Object(m) => Ok(m),
-            _ => Err(io(path, format!("row {i} is not an object"))),
+            _ => Err(io(path, format!("row {} is not an object", first + i))),
         })
         .collect()
+}
+
+/// The rows of one shard as JSON objects (column names as keys), in chunks
+/// of `CHUNK_ROWS`, handed to `f` in order; only `columns` when given.
+fn scan_shard(
+    path: &Path,
+    columns: Option<&[&str]>,
+    f: &mut dyn FnMut(Vec<serde_json::Map<String, Value>>) -> Result<()>,
+) -> Result<()> {
+    let name = path.to_string_lossy();
+    if name.ends_with(".parquet") {
+        let file = fs::File::open(path).map_err(|e| io(path, e))?;
+        let mut b = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| io(path, e))?;
+        if let Some(cols) = columns {
+            let roots: Vec<usize> = b
+                .schema()
+                .fields()
+                .iter()
+                .enumerate()
+                .filter(|(_, f)| cols.contains(&f.name().as_str()))
+                .map(|(i, _)| i)
+                .collect();
+            let mask = parquet::arrow::ProjectionMask::roots(b.parquet_schema(), roots);
+            b = b.with_projection(mask);
+        }
+        let mut done = 0;
+        for batch in b.with_batch_size(CHUNK_ROWS).build().map_err(|e| io(path, e))? {
+            let batch = batch.map_err(|e| io(path, e))?;
+            let mut buf = Vec::new();
+            let mut w = arrow::json::WriterBuilder::new()
+                .with_explicit_nulls(true)
+                .build::<_, arrow::json::writer::JsonArray>(&mut buf);
+            w.write(&batch).map_err(|e| io(path, e))?;
+            w.finish().map_err(|e| io(path, e))?;
+            let values: Vec<Value> =
+                if buf.is_empty() { vec![] } else { serde_json::from_slice(&buf).map_err(|e| io(path, e))? };
+            let n = values.len();
+            f(objects(path, values, done)?)?;
+            done += n;
+        }
+        Ok(())
+    } else if name.ends_with(".jsonl.zst") || name.ends_with(".jsonl") {
+        use std::io::BufRead;
+        let file = fs::File::open(path).map_err(|e| io(path, e))?;
+        let reader: Box<dyn BufRead> = if name.ends_with(".zst") {
+            Box::new(std::io::BufReader::new(zstd::Decoder::new(file).map_err(|e| io(path, e))?))
+        } else {
+            Box::new(std::io::BufReader::new(file))
+        };
+        let (mut chunk, mut done) = (Vec::new(), 0);
+        for (i, line) in reader.lines().enumerate() {
+            let line = line.map_err(|e| io(path, e))?;
+            if line.trim().is_empty() {
+                continue;
+            }
+            let mut v: Value = serde_json::from_str(&line).map_err(|e| io(path, format!("line {}: {e}", i + 1)))?;
+            if let (Some(cols), Value::Object(m)) = (columns, &mut v) {
+                m.retain(|k, _| cols.contains(&k.as_str()));
+            }
+            chunk.push(v);
+            if chunk.len() == CHUNK_ROWS {
+                let n = chunk.len();
+                f(objects(path, std::mem::take(&mut chunk), done)?)?;
+                done += n;
+            }
+        }
+        if !chunk.is_empty() {
+            f(objects(path, chunk, done)?)?;
+        }
+        Ok(())
+    } else {
+        Err(Error::Usage(format!("{}: not a Parquet or JSON lines shard", path.display())))
+    }
 }
 
 /// `train-00001-of-00004.parquet` -> (1, 4).
@@ -310,9 +363,7 @@ fn load_task(lake: &Lake, run: &str, task: u32) -> std::result::Result<Task, Str
 /// (rollouts, successes, succ) of each edge (run, node, child) the rows name.
 type Success = BTreeMap<(String, i64, i64), (Option<i64>, Option<i64>, Option<f64>)>;
 
-fn subtree_success(session: &LakeSession, dataset: &[Row]) -> Result<Success> {
-    let edges: BTreeSet<(String, i64, i64)> =
-        dataset.iter().filter_map(|r| Some((r.text("run")?.to_string(), r.int("node")?, r.int("child")?))).collect();
+fn subtree_success(session: &LakeSession, edges: &BTreeSet<(String, i64, i64)>) -> Result<Success> {
     if edges.is_empty() {
         return Ok(BTreeMap::new());
     }
@@ -568,7 +619,14 @@ fn check_row(row: &Row, run: &str, task: &Task, replay: &mut TaskReplay, success
 }
 
 /// What is wrong with the card, given the shards and the rows.
-fn check_card(card: Option<&str>, globs: &[String], shards: &[String], all: &[String], rows: &[Row]) -> Option<String> {
+fn check_card(
+    card: Option<&str>,
+    globs: &[String],
+    shards: &[String],
+    all: &[String],
+    rows: usize,
+    counted: &BTreeMap<(String, String, String), usize>,
+) -> Option<String> {
     let Some(card) = card else { return Some("the dataset has no README.md".into()) };
     if globs.is_empty() {
         return Some("the card names no data_files".into());
@@ -589,8 +647,8 @@ fn check_card(card: Option<&str>, globs: &[String], shards: &[String], all: &[St
     });
     match claimed {
         None => return Some("the card states no \"N rows in K shard(s).\"".into()),
-        Some((n, _)) if n != rows.len() => {
-            return Some(format!("the card counts {n} rows, the shards hold {}", rows.len()));
+        Some((n, _)) if n != rows => {
+            return Some(format!("the card counts {n} rows, the shards hold {rows}"));
         }
         Some((_, k)) if k != shards.len() => {
             return Some(format!("the card counts {k} shard(s), the dataset has {}", shards.len()));
@@ -616,11 +674,6 @@ fn check_card(card: Option<&str>, globs: &[String], shards: &[String], all: &[St
         }
         let Ok(n) = cells[3].parse::<usize>() else { return Some(format!("card row {l:?} has no count")) };
         table.insert((cells[0].into(), cells[1].into(), cells[2].into()), n);
-    }
-    let mut counted: BTreeMap<(String, String, String), usize> = BTreeMap::new();
-    for r in rows {
-        let k = |c: &str| r.text(c).unwrap_or_default().to_string();
-        *counted.entry((k("scenario"), k("origin"), k("source"))).or_default() += 1;
     }
     let keys: BTreeSet<&(String, String, String)> = table.keys().chain(counted.keys()).collect();
     for k in keys {
@@ -650,19 +703,76 @@ pub fn verify_export(session: &LakeSession, dataset: &Path) -> Result<Verificati
     if shards.is_empty() {
         return Err(Error::Usage(format!("{}: no shard matches {}", dataset.display(), globs.join(", "))));
     }
-    let mut rows = Vec::new();
+    // Pass 1, light columns only: the edges whose subtree success the
+    // rows state (one query for all of them) and the card's counts.
+    let mut rows = 0usize;
+    let mut edges: BTreeSet<(String, i64, i64)> = BTreeSet::new();
+    let mut counted: BTreeMap<(String, String, String), usize> = BTreeMap::new();
     for s in &shards {
-        let path: PathBuf = dataset.join(s);
-        for (i, v) in read_shard(&path)?.into_iter().enumerate() {
-            rows.push(Row { index: rows.len(), shard: s.clone(), shard_row: i, v });
-        }
+        let light = ["run", "node", "child", "scenario", "origin", "source"];
+        scan_shard(&dataset.join(s), Some(&light), &mut |chunk| {
+            for r in chunk {
+                rows += 1;
+                let text = |k: &str| r.get(k).and_then(Value::as_str).unwrap_or_default().to_string();
+                *counted.entry((text("scenario"), text("origin"), text("source"))).or_default() += 1;
+                let int = |k: &str| r.get(k).and_then(Value::as_i64);
+                if let (Some(run), Some(node), Some(child)) =
+                    (r.get("run").and_then(Value::as_str), int("node"), int("child"))
+                {
+                    edges.insert((run.to_string(), node, child));
+                }
+            }
+            Ok(())
+        })?;
     }
-    let success = subtree_success(session, &rows)?;
+    let success = subtree_success(session, &edges)?;
+    drop(edges);
 
-    // Rows by (run, task); a row that names no run or task fails lineage.
+    // Pass 2, chunk by chunk: every check of every row. Rows come in shard
+    // order, so the first chunk with a failure holds the first bad row.
+    let mut v = Verification { shards: shards.clone(), rows, ..Verification::default() };
+    let mut by_check = [0usize; ROW_CHECKS.len()];
+    let mut index = 0usize;
+    for s in &shards {
+        let mut shard_row = 0usize;
+        scan_shard(&dataset.join(s), None, &mut |chunk| {
+            let rows: Vec<Row> = chunk
+                .into_iter()
+                .enumerate()
+                .map(|(i, v)| Row { index: index + i, shard: s.clone(), shard_row: shard_row + i, v })
+                .collect();
+            index += rows.len();
+            shard_row += rows.len();
+            let mut failures = check_rows(session, &rows, &success);
+            failures.sort_by_key(|f| (f.row, ROW_CHECKS.iter().position(|c| *c == f.check)));
+            let mut last = None;
+            for f in &failures {
+                let c = ROW_CHECKS.iter().position(|c| *c == f.check).expect("a row check");
+                if last != Some((f.row, c)) {
+                    by_check[c] += 1;
+                }
+                if last.is_none_or(|(row, _)| row != f.row) {
+                    v.rows_failed += 1;
+                }
+                last = Some((f.row, c));
+            }
+            if v.first.is_none() {
+                v.first = failures.into_iter().next();
+            }
+            Ok(())
+        })?;
+    }
+    v.failed_by_check = ROW_CHECKS.iter().copied().zip(by_check).collect();
+    v.card = check_card(card.as_deref(), if card_globs_given { &globs } else { &[] }, &shards, &all, rows, &counted);
+    Ok(v)
+}
+
+/// The failures of a chunk of rows, its tasks checked in parallel.
+fn check_rows(session: &LakeSession, rows: &[Row], success: &Success) -> Vec<Failure> {
+    // Rows by (run, task); a row that names no run or node fails lineage.
     let mut failures: Vec<Failure> = Vec::new();
     let mut by_task: BTreeMap<(String, u32), Vec<&Row>> = BTreeMap::new();
-    for r in &rows {
+    for r in rows {
         let (Some(run), Some(node)) = (r.text("run"), r.int("node")) else {
             failures.push(r.fail("lineage", "the row names no run or node"));
             continue;
@@ -684,22 +794,12 @@ pub fn verify_export(session: &LakeSession, dataset: &Path) -> Result<Verificati
             Err(e) => rs.iter().map(|r| r.fail("lineage", e.clone())).collect(),
             Ok(task) => {
                 let mut replay = TaskReplay::new(&task.log, run).checking_path();
-                rs.iter().flat_map(|r| check_row(r, run, &task, &mut replay, &success)).collect()
+                rs.iter().flat_map(|r| check_row(r, run, &task, &mut replay, success)).collect()
             }
         })
         .collect();
     failures.extend(found.into_iter().flatten());
-    failures.sort_by_key(|f| (f.row, ROW_CHECKS.iter().position(|c| *c == f.check)));
-
-    let mut v = Verification { shards: shards.clone(), rows: rows.len(), ..Verification::default() };
-    for c in ROW_CHECKS {
-        let n: BTreeSet<usize> = failures.iter().filter(|f| f.check == c).map(|f| f.row).collect();
-        v.failed_by_check.push((c, n.len()));
-    }
-    v.rows_failed = failures.iter().map(|f| f.row).collect::<BTreeSet<_>>().len();
-    v.first = failures.into_iter().next();
-    v.card = check_card(card.as_deref(), if card_globs_given { &globs } else { &[] }, &shards, &all, &rows);
-    Ok(v)
+    failures
 }
 
 #[cfg(test)]

@@ -73,7 +73,7 @@ impl TaskLog {
     }
 
     /// The observation with its instruction as the policy read it.
-    pub fn as_read(&self, mut obs: Observation) -> Observation {
+    fn as_read(&self, mut obs: Observation) -> Observation {
         if let ObservationEvent::Instruction { stage, text } = &mut obs.event
             && let Some(t) = self.instructions.get(stage)
         {

@@ -19,6 +19,9 @@ use crate::{LakeSession, SessionOptions};
 
 /// Extends `run` of the lake at `root` under every node `sql` returns.
 pub fn extend_from_sql(root: &Path, run: &str, sql: &str, branching: Option<u32>) -> Result<Extended> {
+    // A query read from a file ends with a newline the same query typed
+    // inline does not have; both name one extension.
+    let sql = sql.trim();
     let lake = Lake::open(root)?;
     lake.require_run(run)?;
     let nodes = || -> magma_ingest::Result<Vec<u64>> {

@@ -122,7 +122,7 @@ fn from_sql_extends_the_nodes_the_query_returns_once() {
     assert_eq!(r.code, 0, "{r:?}");
     assert!(r.stdout.contains("nothing added"), "{}", r.stdout);
     let file = lake.parent().unwrap().join(format!("{}-failed-grasps.sql", std::process::id()));
-    std::fs::write(&file, FAILED_GRASPS).unwrap();
+    std::fs::write(&file, format!("{FAILED_GRASPS}\n")).unwrap();
     let f = file.to_str().unwrap();
     let r = run(BIN, &["gen", "--lake", l, "--run", "g", "--extend", "--from-sql-file", f, "--branching", "2"]);
     assert_eq!(r.code, 0, "{r:?}");

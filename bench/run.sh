@@ -14,7 +14,9 @@
 #   SCALE_BASE=N       tasks per block of the 1x scale run (default 5; 10x and
 #                      100x follow)
 #   ROWS="..."         the rows to run, of: logging mcap metrics replay scale
-#                      (default: all)
+#                      sqlreplay (default: all)
+#   SQLREPLAY_TASKS=N  tasks of the sqlreplay lake (default 70: magma-gen
+#                      over all seven scenarios, B = 2: about 4,400 nodes)
 #   CALLGRIND=0        skip the instruction counts (valgrind) of the logging
 #                      and replay rows
 set -euo pipefail
@@ -25,13 +27,13 @@ mkdir -p "$cache"
 per_block="${1:-2500}"
 batch_tasks="${BATCH_TASKS:-256}"
 scale_base="${SCALE_BASE:-5}"
-rows="${ROWS:-logging mcap metrics replay scale}"
+rows="${ROWS:-logging mcap metrics replay scale sqlreplay}"
 out="$cache/results"
 rm -rf "$out"
 mkdir -p "$out"
 want() { [[ " $rows " == *" $1 "* ]]; }
 
-if want metrics; then
+if want metrics || want sqlreplay; then
   if [ -n "${MAGMA_BIN:-}" ]; then
     magma="$MAGMA_BIN"
   else
@@ -122,6 +124,21 @@ if want metrics; then
   fi
 
   "$venv/bin/python" bench/metrics_vs_duckdb.py "$magma" "$lake" 3 > "$out/metrics.json"
+fi
+
+# SQL replay: `replay_state(run, node)` over every node of a magma-gen run
+# in one query, against `magma replay state --json` once per node.
+if want sqlreplay; then
+  format=$(sed -n 's/^pub const FORMAT_VERSION: u32 = \([0-9]*\);/\1/p' schemas/src/lib.rs)
+  sq_tasks="${SQLREPLAY_TASKS:-70}"
+  lake="$cache/lake-sqlreplay-v$format-$sq_tasks"
+  if [ ! -f "$lake/.complete" ]; then
+    rm -rf "$lake"
+    "$magma" gen --lake "$lake" --run mg --collector magma-gen --branching 2 --tasks "$sq_tasks" --seed 1 \
+      --jobs "$(nproc)" >&2
+    touch "$lake/.complete"
+  fi
+  python3 bench/replay_sql.py "$magma" "$lake" mg 200 3 > "$out/sqlreplay.json"
 fi
 
 # Scale: the same plan at 1x, 10x and 100x the tasks, on one worker (so

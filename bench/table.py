@@ -14,7 +14,7 @@ import sys
 
 crit, res, scale_base = sys.argv[1], sys.argv[2], int(sys.argv[3])
 # Only the rows this run measured: criterion keeps older groups' results.
-want = set(os.environ.get("ROWS", "logging mcap metrics replay scale").split())
+want = set(os.environ.get("ROWS", "logging mcap metrics replay scale sqlreplay").split())
 
 
 def median_s(group, name):
@@ -82,6 +82,17 @@ for g in ["symbolic", "physics"]:
         a, b, c = ir["checkpoint"], ir["live"], ir["root"]
         rows.append(("replay from checkpoint vs live re-exec (Ir)", size, giga(a), giga(b), a / b, "<= 1.2", a / b <= 1.2))
         rows.append(("replay from root / replay from checkpoint (Ir)", size, giga(a), giga(c), c / a, ">= 20", c / a >= 20))
+
+q = load("sqlreplay.json")
+if q:
+    size = f"{q['rows']:,} nodes"
+    per_s = lambda x: f"{x:,.0f}/s"
+    r = q["ratio"]
+    rows.append(("replay_state in SQL vs replay state per node (rows/s)", size, per_s(q["sql_rows_per_s"]), per_s(q["cli_rows_per_s"]), r, ">= 10", r >= 10))
+    r = q["cpu_ratio"]
+    rows.append(("  the same, rows per CPU second", size, per_s(q["sql_rows_per_cpu_s"]), per_s(q["cli_rows_per_cpu_s"]), r, "(info)", None))
+    r = q["hash_rows_per_s"] / q["cli_rows_per_s"]
+    rows.append(("  replay_hash in SQL (rows/s)", size, per_s(q["hash_rows_per_s"]), per_s(q["cli_rows_per_s"]), r, "(info)", None))
 
 scale = {}
 for mult in [1, 10, 100]:

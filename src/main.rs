@@ -111,14 +111,22 @@ enum Command {
         /// Draw no stage perturbations (the no-injection ablation).
         #[arg(long)]
         no_injection: bool,
-        /// Re-execute from the lake: rebuild each --from-node state of the existing run --run by
-        /// replay, expand it with the run's policy and coach, and commit the new branches as a new
-        /// batch of the same run. The same nodes and --branching again add nothing.
-        #[arg(long, requires = "from_node", conflicts_with_all = ["collector", "plan", "tasks", "resume", "batch_tasks"])]
+        /// Re-execute from the lake: rebuild each --from-node state (or each node --from-sql
+        /// returns) of the existing run --run by replay, expand it with the run's policy and coach,
+        /// and commit the new branches as a new batch of the same run. The same nodes (or query)
+        /// and --branching again add nothing.
+        #[arg(long, requires = "from", conflicts_with_all = ["collector", "plan", "tasks", "resume", "batch_tasks"])]
         extend: bool,
         /// A node id to expand (with --extend); repeatable.
-        #[arg(long, value_name = "ID", requires = "extend")]
+        #[arg(long, value_name = "ID", requires = "extend", group = "from")]
         from_node: Vec<u64>,
+        /// A query whose `node` column (and `run`, when the lake has several runs) names the nodes
+        /// to expand (with --extend), e.g. "SELECT run, child AS node FROM transitions WHERE ...".
+        #[arg(long, value_name = "SQL", requires = "extend", group = "from")]
+        from_sql: Option<String>,
+        /// --from-sql with the query read from FILE.
+        #[arg(long, value_name = "FILE", requires = "extend", group = "from")]
+        from_sql_file: Option<PathBuf>,
         /// SimUser: template (built in) or openai:<base-url>#<model>.
         #[arg(long, default_value = "template")]
         simuser: String,
@@ -278,6 +286,10 @@ enum ReproduceCommand {
         /// The lake the runs go to (kept; runs already there are reused).
         #[arg(long, value_name = "DIR", default_value = "magma-table2-lake")]
         lake: PathBuf,
+        /// Another plan than the paper's (data/plans/paper-180.toml); the
+        /// paper's numbers are printed beside it all the same.
+        #[arg(long, value_name = "FILE")]
+        plan: Option<PathBuf>,
         #[arg(long, default_value_t = 2)]
         jobs: usize,
         /// Print JSON instead of Markdown.
@@ -303,6 +315,17 @@ enum ExportCommand {
         /// Rows per shard.
         #[arg(long, value_name = "N", default_value_t = magma_query::export::SHARD_ROWS_DEFAULT)]
         shard_rows: usize,
+    },
+    /// Trace every row of an exported dataset (Parquet or JSONL shards and its card) back to the
+    /// lake: lineage ids, prompt and completion against replay, state hashes along the path,
+    /// rollouts and successes against subtree_success, the card's counts. One summary line;
+    /// exits non-zero naming the first bad row and the check it failed.
+    Verify {
+        #[arg(long, value_name = "DIR")]
+        lake: PathBuf,
+        /// The exported dataset (the directory holding README.md and data/).
+        #[arg(long, value_name = "DIR")]
+        dataset: PathBuf,
     },
 }
 
@@ -515,6 +538,16 @@ fn run(cli: Cli) -> Result<()> {
             }
             Ok(())
         }
+        Command::Export { command: ExportCommand::Verify { lake, dataset } } => {
+            let session = LakeSession::open(&lake, &SessionOptions::default())?;
+            let v = magma_query::export_verify::verify_export(&session, &dataset)?;
+            outln!("{}", v.summary());
+            match (&v.first, &v.card) {
+                (Some(f), _) => bail!("{f}"),
+                (None, Some(card)) => bail!("the dataset card: {card}"),
+                (None, None) => Ok(()),
+            }
+        }
         Command::Metrics { lake, runs, memory_limit } => {
             let mut opts = SessionOptions::default();
             opts.memory_limit = memory_limit.unwrap_or(opts.memory_limit);
@@ -538,14 +571,22 @@ fn run(cli: Cli) -> Result<()> {
             no_injection,
             extend,
             from_node,
+            from_sql,
+            from_sql_file,
             simuser,
             concurrency,
             batch_tasks,
         } => {
             if extend {
-                let lake = Lake::open(&lake)?;
                 let t0 = Instant::now();
-                let r = magma_ingest::extend::extend(&lake, &run, &from_node, branching)?;
+                let sql = match from_sql_file {
+                    Some(f) => Some(std::fs::read_to_string(&f).with_context(|| format!("reading {}", f.display()))?),
+                    None => from_sql,
+                };
+                let r = match sql {
+                    Some(sql) => magma_query::extend_sql::extend_from_sql(&lake, &run, &sql, branching)?,
+                    None => magma_ingest::extend::extend(&Lake::open(&lake)?, &run, &from_node, branching)?,
+                };
                 if r.already {
                     outln!("run {run}: extension {} is already committed; nothing added", r.batch);
                 } else {
@@ -613,10 +654,10 @@ fn run(cli: Cli) -> Result<()> {
             (Some(lake), Some(run)) => calibrate_run(&lake, &run, name, out),
             _ => calibrate_paper(targets.as_deref(), &profiles, out.as_deref()),
         },
-        Command::Reproduce { command: ReproduceCommand::Table2 { seeds, seed, lake, jobs, json } } => {
+        Command::Reproduce { command: ReproduceCommand::Table2 { seeds, seed, lake, plan, jobs, json } } => {
             let seeds: Vec<u64> = if seed.is_empty() { (1..=seeds).collect() } else { seed };
             // One line per run collected (a run already in the lake counts at once).
-            let r = magma_query::reproduce::reproduce(&lake, &seeds, jobs, &|run, d, t| {
+            let r = magma_query::reproduce::reproduce(&lake, plan.as_deref(), &seeds, jobs, &|run, d, t| {
                 if d == t {
                     errln!("table2: {run}: {t} tasks");
                 }
@@ -662,14 +703,7 @@ fn run(cli: Cli) -> Result<()> {
                 bail!("node {node}: replayed hash {} differs from the logged {}", s.replayed_hash, s.node.state_hash);
             }
             if json {
-                let v = serde_json::json!({
-                    "node": s.node,
-                    "state_hash": s.replayed_hash,
-                    "observation": s.observation,
-                    "history": s.history,
-                    "privileged": s.world.latent(),
-                });
-                outln!("{}", serde_json::to_string_pretty(&v)?);
+                outln!("{}", serde_json::to_string_pretty(&s.to_json())?);
             } else {
                 out!("{}", s.text());
             }

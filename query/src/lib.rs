@@ -7,8 +7,11 @@
 
 pub mod error;
 pub mod export;
+pub mod export_verify;
+pub mod extend_sql;
 pub mod format;
 pub mod metrics;
+pub mod replay_fn;
 pub mod reproduce;
 pub mod report;
 pub mod session;

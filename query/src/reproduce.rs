@@ -147,6 +147,9 @@ pub struct Ordering {
 /// The whole reproduction.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Reproduction {
+    /// The plan's path (`data/plans/paper-180.toml`, the paper's, unless
+    /// another was given: the paper's numbers are for that one only).
+    pub plan: String,
     pub seeds: Vec<u64>,
     pub methods: Vec<MethodResult>,
     pub orderings: Vec<Ordering>,
@@ -155,8 +158,10 @@ pub struct Reproduction {
 
 /// Collects every method for every seed into `lake` (a run already there
 /// is finished or kept as is: `gen --resume`), then reads the numbers.
+/// `plan`: the paper's (`None`) or another plan file.
 pub fn reproduce(
     lake_dir: &Path,
+    plan: Option<&Path>,
     seeds: &[u64],
     jobs: usize,
     progress: &(dyn Fn(&str, u32, u32) + Sync),
@@ -166,7 +171,8 @@ pub fn reproduce(
         return Err(Error::Usage("reproduce needs at least one seed".into()));
     }
     let targets = Targets::paper();
-    let plan = load_plan(&targets.plan)?;
+    let plan_path = plan.map_or_else(|| targets.plan.clone(), |p| p.display().to_string());
+    let plan = load_plan(&plan_path)?;
     let lake = Lake::create_or_open(lake_dir)?;
     for &seed in seeds {
         for m in &METHODS {
@@ -203,7 +209,7 @@ pub fn reproduce(
         methods.push(MethodResult { method: *m, runs, ours, paper, fitted });
     }
     let orderings = orderings(&methods);
-    Ok(Reproduction { seeds: seeds.to_vec(), methods, orderings, seconds: t0.elapsed().as_secs_f64() })
+    Ok(Reproduction { plan: plan_path, seeds: seeds.to_vec(), methods, orderings, seconds: t0.elapsed().as_secs_f64() })
 }
 
 /// The cells of `collector` that a calibration target fixed.
@@ -265,11 +271,17 @@ impl Reproduction {
     pub fn markdown(&self) -> String {
         let mut s = String::new();
         s.push_str(&format!(
-            "Table 2 on data/plans/paper-180.toml, {} seeds ({}): ours is mean ± std over the seeds; \
+            "Table 2 on {}, {} seeds ({}): ours is mean ± std over the seeds; \
              `*` marks a cell the stand-ins were fitted to (data/calibration/paper.toml), every other \
-             cell of ours is a prediction.\n\n",
+             cell of ours is a prediction.{}\n\n",
+            self.plan,
             self.seeds.len(),
-            self.seeds.iter().map(u64::to_string).collect::<Vec<_>>().join(", ")
+            self.seeds.iter().map(u64::to_string).collect::<Vec<_>>().join(", "),
+            if self.plan == Targets::paper().plan {
+                ""
+            } else {
+                " The paper's numbers are for its plan (data/plans/paper-180.toml), not this one."
+            }
         ));
         s.push_str("| method | |");
         for (_, h) in STATS {
@@ -345,6 +357,6 @@ impl Reproduction {
             .iter()
             .map(|o| json!({"claim": o.claim, "holds": o.holds, "per_seed": o.per_seed}))
             .collect();
-        json!({"seeds": self.seeds, "methods": methods, "orderings": orderings, "seconds": self.seconds})
+        json!({"plan": self.plan, "seeds": self.seeds, "methods": methods, "orderings": orderings, "seconds": self.seconds})
     }
 }

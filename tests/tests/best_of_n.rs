@@ -21,7 +21,7 @@ fn scratch(name: &str) -> PathBuf {
 fn gen_bon(lake: &Path, jobs: &str) {
     let l = lake.to_str().unwrap();
     let args =
-        ["gen", "--lake", l, "--run", "t", "--collector", "best-of-n", "--tasks", "14", "--seed", "5", "--jobs", jobs];
+        ["gen", "--lake", l, "--run", "t", "--collector", "best-of-n", "--tasks", "42", "--seed", "5", "--jobs", jobs];
     let r = run(BIN, &args);
     assert_eq!(r.code, 0, "{r:?}");
 }

@@ -868,19 +868,7 @@ fn demo(lake_dir: &Path, out: &Path, tasks: u64, report: &Path) -> Result<()> {
         ("demo-expert", "expert", "noisy-oracle:large", "none"),
     ];
     for (run, collector, policy, coach) in runs {
-        let cfg = GenConfig {
-            run: run.into(),
-            collector: collector.into(),
-            plan: plan.clone(),
-            seed: 1,
-            policy: policy.into(),
-            injection: true,
-            branching: 1,
-            coach: coach.into(),
-            simuser: "template".into(),
-            concurrency: 1,
-            batch_tasks: magma_ingest::generate::BATCH_TASKS,
-        };
+        let cfg = GenConfig { coach: coach.into(), ..GenConfig::new(run, collector, plan.clone(), 1, policy) };
         cfg.validate()?;
         let t1 = Instant::now();
         let r = run_collection(&lake, &cfg, jobs, true, &|_, _| {})?;

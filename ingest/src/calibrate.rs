@@ -283,20 +283,7 @@ pub fn tally(cfg: &GenConfig, models: &Models, tasks: &[PlannedTask]) -> Result<
 /// The configuration of a calibration collection: the collector with the
 /// coach and branching it runs with in the paper's protocol.
 pub fn collection_config(collector: &str, plan: Plan, seed: u64, policy: &str) -> GenConfig {
-    let coach = crate::generate::default_coach(collector);
-    GenConfig {
-        run: format!("calibrate-{collector}-{seed}"),
-        collector: collector.into(),
-        plan,
-        seed,
-        policy: policy.into(),
-        injection: true,
-        branching: 1,
-        coach: coach.into(),
-        simuser: "template".into(),
-        concurrency: 1,
-        batch_tasks: crate::generate::BATCH_TASKS,
-    }
+    GenConfig::new(&format!("calibrate-{collector}-{seed}"), collector, plan, seed, policy)
 }
 
 /// The models of `cfg` with `profile` as the policy.

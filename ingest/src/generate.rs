@@ -80,6 +80,26 @@ pub struct GenConfig {
 }
 
 impl GenConfig {
+    /// A collection of `plan` with `collector`'s default coach, injection
+    /// on, `B = 1`, the template SimUser, one request at a time and the
+    /// default batch size: what `magma calibrate`, `magma reproduce` and
+    /// the demo collect.
+    pub fn new(run: &str, collector: &str, plan: Plan, seed: u64, policy: &str) -> GenConfig {
+        GenConfig {
+            run: run.into(),
+            collector: collector.into(),
+            plan,
+            seed,
+            policy: policy.into(),
+            injection: true,
+            branching: 1,
+            coach: default_coach(collector).into(),
+            simuser: "template".into(),
+            concurrency: 1,
+            batch_tasks: BATCH_TASKS,
+        }
+    }
+
     /// What `run.json` records: everything that shapes the run (not `--jobs`,
     /// which never changes the result).
     pub fn to_json(&self) -> Value {

@@ -14,7 +14,7 @@ use std::path::Path;
 
 use magma_ingest::Lake;
 use magma_ingest::calibrate::{Targets, load_plan};
-use magma_ingest::generate::{GenConfig, default_coach, run_collection};
+use magma_ingest::generate::{GenConfig, run_collection};
 use serde::Deserialize;
 use serde_json::{Value, json};
 
@@ -177,19 +177,7 @@ pub fn reproduce(
     for &seed in seeds {
         for m in &METHODS {
             let run = run_name(m, seed);
-            let cfg = GenConfig {
-                run: run.clone(),
-                collector: m.collector.into(),
-                plan: plan.clone(),
-                seed,
-                policy: m.policy.into(),
-                injection: true,
-                branching: 1,
-                coach: default_coach(m.collector).into(),
-                simuser: "template".into(),
-                concurrency: 1,
-                batch_tasks: 64,
-            };
+            let cfg = GenConfig { batch_tasks: 64, ..GenConfig::new(&run, m.collector, plan.clone(), seed, m.policy) };
             run_collection(&lake, &cfg, jobs, true, &|d, t| progress(&run, d, t))?;
         }
     }

@@ -973,7 +973,7 @@ fn calibrate_paper(targets: Option<&Path>, only: &[String], out: Option<&Path>) 
     names.sort_by_key(|n| (n.as_str() != "large", n.to_string()));
     for name in names {
         let p = &t.profiles[name];
-        let start = Profile::load(&p.profile).or_else(|_| Profile::load(name))?;
+        let start = Targets::start_profile(p, &Profile::load(&p.profile).or_else(|_| Profile::load(name))?);
         let t0 = Instant::now();
         errln!("calibrate: {name}: fitting {} to {} targets", p.fit.join(", "), p.targets.len());
         let f = fit(&t, p, &start, &|n, l| {

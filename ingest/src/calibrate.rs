@@ -74,6 +74,11 @@ pub struct ProfileTargets {
     pub profile: String,
     /// The probabilities the fit moves (`Profile::PROBABILITIES`).
     pub fit: Vec<String>,
+    /// Where the fit starts each of them (the values set by hand before
+    /// any fit), so a rerun starts where the first run did and writes the
+    /// same file; a parameter not named starts at the profile's value.
+    #[serde(default)]
+    pub start: BTreeMap<String, f64>,
     #[serde(rename = "target")]
     pub targets: Vec<Target>,
 }
@@ -108,6 +113,13 @@ impl Targets {
                     )));
                 }
             }
+            for (f, v) in &p.start {
+                if !p.fit.contains(f) || !(0.0..=1.0).contains(v) {
+                    return Err(Error::Usage(format!(
+                        "{file}: [{name}] start {f:?} = {v}: a start is a fitted probability, in 0..=1"
+                    )));
+                }
+            }
             for t in &p.targets {
                 let ok = match (&t.collector, &t.suite) {
                     (Some(c), None) => COLLECTOR_STATS.contains(&t.stat.as_str()) && LABEL_FREE.contains(&c.as_str()),
@@ -128,6 +140,15 @@ impl Targets {
             }
         }
         Ok(t)
+    }
+
+    /// The profile the fit of `p` starts from: `base` with `p.start` set.
+    pub fn start_profile(p: &ProfileTargets, base: &Profile) -> Profile {
+        let mut out = base.clone();
+        for (k, v) in &p.start {
+            out.set(k, *v);
+        }
+        out
     }
 
     /// The embedded paper targets.

@@ -67,8 +67,11 @@ impl LakeManifest {
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Segment(pub u64, pub String);
 
-/// One file a commit makes visible.
+/// One file a commit makes visible. Unknown keys are refused: a damaged
+/// key name would otherwise drop its value silently (`segments` has a
+/// default).
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct CommitFile {
     /// Path relative to the lake root.
     pub path: String,
@@ -86,6 +89,7 @@ pub struct CommitFile {
 
 /// The record that makes a batch visible.
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Commit {
     pub batch: String,
     /// Task indices the batch covers (empty for the run batch).
@@ -158,6 +162,9 @@ impl CommitFile {
     /// Checks `bytes` (the whole file) against the record: size, hash and
     /// every segment. The first difference, as a message.
     pub fn verify(&self, bytes: &[u8]) -> std::result::Result<(), String> {
+        if self.is_parquet() && self.segments.is_empty() {
+            return Err("its commit record holds no segment hashes for it: the commit record is damaged".into());
+        }
         if bytes.len() as u64 != self.bytes {
             return Err(format!("{} bytes where its commit recorded {}", bytes.len(), self.bytes));
         }

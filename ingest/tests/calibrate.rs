@@ -23,6 +23,16 @@ fn the_paper_targets_are_baseline_rows_with_their_lines() {
     let mut collectors = std::collections::BTreeSet::new();
     for p in t.profiles.values() {
         assert!(!p.fit.is_empty());
+        // Every fitted parameter has its start written down, so a rerun
+        // starts where the first fit did (not from the fitted file).
+        let keys: Vec<&String> = p.start.keys().collect();
+        let mut fit: Vec<&String> = p.fit.iter().collect();
+        fit.sort();
+        assert_eq!(keys, fit, "{}", p.profile);
+        let start = Targets::start_profile(p, &Profile::large());
+        for (k, v) in &p.start {
+            assert_eq!(start.get(k), *v);
+        }
         for target in &p.targets {
             assert!(target.line > 200, "{target:?}");
             if let Some(c) = &target.collector {
@@ -38,6 +48,10 @@ fn the_paper_targets_are_baseline_rows_with_their_lines() {
         .unwrap_err()
         .to_string();
     assert!(e.starts_with("t.toml: [x] fit names \"p_nope\""), "{e}");
+    let e = Targets::parse("t.toml", "plan = \"p\"\nseeds = [1]\n[x]\nprofile = \"x\"\nfit = [\"p_error\"]\nstart = { p_blind = 0.5 }\n[[x.target]]\ncollector = \"best-of-n\"\nstat = \"coverage\"\nvalue = 0.5\nscale = 0.1\nline = 1\n")
+        .unwrap_err()
+        .to_string();
+    assert!(e.starts_with("t.toml: [x] start \"p_blind\""), "{e}");
 }
 
 /// A targets file over a small plan, one seed: Best-of-N coverage only.

@@ -2,7 +2,8 @@
 //! collectors run in seconds: every method and ordering is reported, the
 //! fitted cells are marked, the lake is byte-identical whatever `--jobs`,
 //! a second call reuses the runs it finds, and bad flags are one-line
-//! errors that write nothing.
+//! errors that write nothing. `magma calibrate --lake` writes a profile
+//! that `gen` reads back, and its bad input is one line too.
 
 use std::path::PathBuf;
 
@@ -87,5 +88,35 @@ fn bad_reproduce_flags_are_one_line_errors_that_write_nothing() {
     let r = run(BIN, &["reproduce", "table2", "--seeds", "0", "--lake", l]);
     assert_one_line_error(&r, "at least one seed");
     assert!(!lake.exists());
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn calibrate_from_a_lake_writes_a_profile_gen_can_use_and_bad_input_is_one_line() {
+    let dir = scratch("calibrate");
+    let lake = dir.join("lake");
+    let l = lake.to_str().unwrap();
+    let r = run(BIN, &["gen", "--lake", l, "--run", "b", "--collector", "best-of-n", "--tasks", "21", "--seed", "4"]);
+    assert_eq!(r.code, 0, "{r:?}");
+    let out = dir.join("fitted.toml");
+    let o = out.to_str().unwrap();
+    let r = run(BIN, &["calibrate", "--lake", l, "--run", "b", "--name", "mine", "--out", o]);
+    assert_eq!(r.code, 0, "{r:?}");
+    assert!(r.stdout.contains("p_persist") && r.stdout.contains(&format!("profile -> {o}")), "{}", r.stdout);
+    // The estimate is a profile the stand-in reads.
+    let policy = format!("noisy-oracle:{o}");
+    let r = run(BIN, &["gen", "--lake", l, "--run", "m", "--collector", "best-of-n", "--tasks", "3", "--policy", &policy]);
+    assert_eq!(r.code, 0, "{r:?}");
+    // Bad input: each a one-line error.
+    let r = run(BIN, &["calibrate", "--lake", l, "--run", "nope", "--out", o]);
+    assert_one_line_error(&r, "nope");
+    let r = run(BIN, &["calibrate", "--profile", "medium"]);
+    assert_one_line_error(&r, "no profile \"medium\"");
+    let bad = dir.join("bad.toml");
+    std::fs::write(&bad, "plan = \"p\"\nseeds = [1\n").unwrap();
+    let r = run(BIN, &["calibrate", "--targets", bad.to_str().unwrap()]);
+    assert_one_line_error(&r, &format!("{}:", bad.display()));
+    let r = run(BIN, &["calibrate", "--lake", l]);
+    assert_ne!(r.code, 0, "{r:?}");
     let _ = std::fs::remove_dir_all(&dir);
 }

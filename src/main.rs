@@ -723,7 +723,9 @@ fn run(cli: Cli) -> Result<()> {
             }
             outln!(
                 "run {run}: {} nodes of {} tasks replayed; every state hash matches the log, and so do all {} chat messages",
-                v.nodes, v.tasks, v.messages
+                v.nodes,
+                v.tasks,
+                v.messages
             );
             Ok(())
         }
@@ -807,7 +809,13 @@ fn demo(lake_dir: &Path, out: &Path, tasks: u64, report: &Path) -> Result<()> {
     let data = Data::embedded();
     outln!(
         "{:<18} {:>5} {:>7} {:>9} {:>11} {:>13} {:>8}",
-        "scenario", "tasks", "stages", "succeeded", "transitions", "perturbations", "replay"
+        "scenario",
+        "tasks",
+        "stages",
+        "succeeded",
+        "transitions",
+        "perturbations",
+        "replay"
     );
     let mut total_steps = 0u64;
     for id in ScenarioId::ALL {
@@ -856,10 +864,7 @@ fn demo(lake_dir: &Path, out: &Path, tasks: u64, report: &Path) -> Result<()> {
     }
     outln!("\n{total_steps} transitions in {:.2} s", t0.elapsed().as_secs_f64());
 
-    outln!(
-        "\n2. collection: the demo plan ({} tasks over all seven scenarios), three collectors\n",
-        plan.len()
-    );
+    outln!("\n2. collection: the demo plan ({} tasks over all seven scenarios), three collectors\n", plan.len());
     let lake = Lake::create_or_open(lake_dir)?;
     let jobs = std::thread::available_parallelism().map_or(2, |n| n.get());
     let runs = [
@@ -964,7 +969,10 @@ fn calibrate_paper(targets: Option<&Path>, only: &[String], out: Option<&Path>) 
     };
     for name in only {
         if !t.profiles.contains_key(name) {
-            bail!("{file} has no profile {name:?} (it has: {})", t.profiles.keys().cloned().collect::<Vec<_>>().join(", "));
+            bail!(
+                "{file} has no profile {name:?} (it has: {})",
+                t.profiles.keys().cloned().collect::<Vec<_>>().join(", ")
+            );
         }
     }
     // The large profile first: the small one's targets do not depend on it,
@@ -1135,7 +1143,8 @@ fn eval(
     if r.failed_calls > 0 {
         outln!(
             "  {} of {} model calls had no usable answer (format failures in the log)",
-            r.failed_calls, r.model_calls
+            r.failed_calls,
+            r.model_calls
         );
     }
     outln!("  scores in {}; {:.2} s", lake.run_dir(&run).join("eval.json").display(), t0.elapsed().as_secs_f64());
@@ -1173,7 +1182,8 @@ fn lake_check(dir: &Path, repair: bool) -> Result<()> {
     for (run, h, n) in &r.in_progress {
         outln!(
             "  in progress: run {run} is being written by pid {} (`magma {}`), {n} uncommitted files",
-            h.pid, h.what
+            h.pid,
+            h.what
         );
     }
     for (p, what) in &r.stray {

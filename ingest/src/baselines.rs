@@ -109,7 +109,6 @@ pub fn collect_expert(tr: &mut TaskRun<'_, '_>, planned: &PlannedTask, branching
     collect_magma_gen(tr, planned, branching, None)
 }
 
-
 #[cfg(test)]
 mod tests {
     use std::sync::Arc;

@@ -593,8 +593,12 @@ pub fn estimate(lake: &crate::Lake, run: &str, name: &str) -> Result<Estimate> {
             if matches!(origin, Some(Origin::PolicySample | Origin::Retry)) && !parent.done() {
                 let correct = parent.expert_action();
                 let ignoring = parent.expert_ignoring_failure();
-                let slips: Vec<String> =
-                    parent.rule_slips().iter().filter_map(|s| parent.expert_with_rule_error(*s)).map(|a| canon(&a)).collect();
+                let slips: Vec<String> = parent
+                    .rule_slips()
+                    .iter()
+                    .filter_map(|s| parent.expert_with_rule_error(*s))
+                    .map(|a| canon(&a))
+                    .collect();
                 let action = canon(&t.action);
                 let outcome = if action == canon(&correct) {
                     Taken::Correct

@@ -133,9 +133,9 @@ pub fn check(lake: &Lake) -> Result<Checked> {
                     continue;
                 }
                 if f.path.ends_with(".mcap") {
-                    match message_counts(&p)
-                        .and_then(|counts| crate::mcap_log::read_all(&p).map(|all| (counts, (all.len(), tasks_of(&all)))))
-                    {
+                    match message_counts(&p).and_then(|counts| {
+                        crate::mcap_log::read_all(&p).map(|all| (counts, (all.len(), tasks_of(&all))))
+                    }) {
                         Ok((counts, (n, seen))) => {
                             // The tasks the record lists are the ones the log holds
                             // (a damaged record otherwise misled replay silently).

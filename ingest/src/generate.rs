@@ -358,7 +358,8 @@ pub fn run_collection(
             .filter(is_pending)
             .map(|b| {
                 let chunk = cfg.plan.tasks_in(range(b));
-                let mut w = BatchWriter::begin(lake, &cfg.run, &batch_name(b), chunk.iter().map(|t| t.index).collect())?;
+                let mut w =
+                    BatchWriter::begin(lake, &cfg.run, &batch_name(b), chunk.iter().map(|t| t.index).collect())?;
                 let (mut n, mut iv) = (0, 0);
                 let run_task = |t: &PlannedTask, sink: &mut dyn EventSink| -> Result<(u64, u64)> {
                     // A task that began or ran while an endpoint went down
@@ -492,9 +493,9 @@ fn check_blocks(plan: &Plan, seed: u64, injection: bool, data: &Data) -> Result<
     let mut first = 0u32;
     for b in &plan.blocks {
         if b.tasks > 0 {
-            plan.task(first).spec(seed, injection, data).map_err(|e| {
-                Error::Usage(format!("plan {:?}: block {:?}: {e}", plan.name, b.name))
-            })?;
+            plan.task(first)
+                .spec(seed, injection, data)
+                .map_err(|e| Error::Usage(format!("plan {:?}: block {:?}: {e}", plan.name, b.name)))?;
         }
         first += b.tasks;
     }

@@ -60,10 +60,7 @@ impl Health {
         };
         s.streak += 1;
         if self.failures_max > 0 && s.streak >= self.failures_max && s.down.is_none() {
-            s.down = Some(format!(
-                "model endpoint {} failed {} calls in a row (last: {why})",
-                self.endpoint, s.streak
-            ));
+            s.down = Some(format!("model endpoint {} failed {} calls in a row (last: {why})", self.endpoint, s.streak));
         }
     }
 

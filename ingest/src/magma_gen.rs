@@ -557,7 +557,11 @@ fn collect_tree(
             relax_left -= extra.len();
             received[j + 1] += extra.len();
             for l in &extra {
-                tree.report.relaxed.push(Relaxation { short_stage: j as u32 + 1, from_stage: j as u32, node: l.node.id });
+                tree.report.relaxed.push(Relaxation {
+                    short_stage: j as u32 + 1,
+                    from_stage: j as u32,
+                    node: l.node.id,
+                });
             }
             out.extend(extra);
         }
@@ -572,7 +576,11 @@ fn collect_tree(
             relax_left -= extra.len();
             received[k + 1] += extra.len();
             for l in &extra {
-                tree.report.relaxed.push(Relaxation { short_stage: j as u32 + 1, from_stage: k as u32, node: l.node.id });
+                tree.report.relaxed.push(Relaxation {
+                    short_stage: j as u32 + 1,
+                    from_stage: k as u32,
+                    node: l.node.id,
+                });
             }
             work.entry(k + 1).or_default().extend(extra);
         }

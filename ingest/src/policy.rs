@@ -228,7 +228,9 @@ impl Profile {
                 std::fs::read_to_string(path).map_err(|e| Error::Usage(format!("profile {name_or_path}: {e}")))?;
             return Profile::parse(name_or_path, &text);
         }
-        Err(Error::Usage(format!("unknown noisy-oracle profile {name_or_path:?} (known: small, large, or a .toml file)")))
+        Err(Error::Usage(format!(
+            "unknown noisy-oracle profile {name_or_path:?} (known: small, large, or a .toml file)"
+        )))
     }
 
     /// One probability by name (`PROBABILITIES`).

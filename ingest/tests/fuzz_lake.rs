@@ -78,8 +78,7 @@ fn working_copy(name: &str) -> Lake {
 
 /// Lake files matching `pred`, relative, sorted.
 fn files(lake: &Lake, pred: impl Fn(&str) -> bool) -> Vec<String> {
-    let mut out: Vec<String> =
-        all_files(lake.root()).into_iter().filter(|rel| pred(rel)).collect();
+    let mut out: Vec<String> = all_files(lake.root()).into_iter().filter(|rel| pred(rel)).collect();
     out.sort();
     assert!(!out.is_empty());
     out
@@ -274,7 +273,8 @@ fn damaged_parquet_tables_are_reported_or_caught_by_lake_check() {
         |r| r.ends_with(".parquet"),
         |lake, rel, original| {
             let name = Path::new(rel).file_name().unwrap().to_str().unwrap();
-            let tmp = std::env::temp_dir().join(format!("magma-fuzz-orig-{}-{}", std::process::id(), rel.replace('/', "_")));
+            let tmp =
+                std::env::temp_dir().join(format!("magma-fuzz-orig-{}-{}", std::process::id(), rel.replace('/', "_")));
             std::fs::write(&tmp, original).unwrap();
             let want = read_table(&tmp).unwrap();
             let _ = std::fs::remove_file(&tmp);
@@ -374,7 +374,9 @@ fn damaged_plans_suites_and_prompts_are_one_line_errors_or_run() {
         let mut first = 0;
         for b in &plan.blocks {
             if b.tasks > 0 {
-                plan.task(first).spec(1, true, data).unwrap_or_else(|e| panic!("{file}: a parsed plan cannot build: {e}"));
+                plan.task(first)
+                    .spec(1, true, data)
+                    .unwrap_or_else(|e| panic!("{file}: a parsed plan cannot build: {e}"));
             }
             first += b.tasks;
         }
@@ -383,7 +385,8 @@ fn damaged_plans_suites_and_prompts_are_one_line_errors_or_run() {
     run_toml("suite", &["data/suites/held-out.toml", "data/suites/recovery.toml"], |file, text| {
         Suite::parse(file, text).map(|_| ()).map_err(|e| e.to_string())
     });
-    let prompts = ["coach_correction", "coach_diagnosis", "policy", "simuser"].map(|p| format!("data/prompts/{p}.toml"));
+    let prompts =
+        ["coach_correction", "coach_diagnosis", "policy", "simuser"].map(|p| format!("data/prompts/{p}.toml"));
     let prompts: Vec<&str> = prompts.iter().map(String::as_str).collect();
     run_toml("prompt", &prompts, |file, text| Template::parse(file, text).map(|_| ()).map_err(|e| e.to_string()));
 }
@@ -436,7 +439,11 @@ fn regressions() {
     assert_ne!(tasks, text);
     std::fs::write(&record, tasks).unwrap();
     let c = check(&lake).unwrap();
-    assert!(c.problems.iter().any(|p| p.contains("batch-000000.json: lists tasks {0, 3}, its log")), "{:?}", c.problems);
+    assert!(
+        c.problems.iter().any(|p| p.contains("batch-000000.json: lists tasks {0, 3}, its log")),
+        "{:?}",
+        c.problems
+    );
     std::fs::write(&record, text.replacen("\"batch\":\"batch-000000\"", "\"batch\":\"batch-000001\"", 1)).unwrap();
     let e = lake.commits("r").unwrap_err().to_string();
     assert!(e.contains("batch-000000.json: names batch \"batch-000001\""), "{e}");

@@ -88,8 +88,22 @@ fn text() -> impl Strategy<Value = String> {
 /// JSON values, nested, with the keys the parsers look for.
 fn json_value() -> BoxedStrategy<Value> {
     let key = prop_oneof![
-        proptest::sample::select(&["name", "arguments", "step", "diagnosis", "correction", "recovery", "text", "tool_call", "content", "tool_calls", "function"][..])
-            .prop_map(str::to_string),
+        proptest::sample::select(
+            &[
+                "name",
+                "arguments",
+                "step",
+                "diagnosis",
+                "correction",
+                "recovery",
+                "text",
+                "tool_call",
+                "content",
+                "tool_calls",
+                "function"
+            ][..]
+        )
+        .prop_map(str::to_string),
         "\\PC{0,6}",
     ];
     let leaf = prop_oneof![
@@ -107,11 +121,10 @@ fn json_value() -> BoxedStrategy<Value> {
             proptest::collection::vec((key.clone(), inner), 0..5)
                 .prop_map(|kv| Value::Object(kv.into_iter().collect::<Map<String, Value>>())),
             // An object given as JSON text, as `arguments` often is.
-            proptest::collection::vec(("[a-z]{1,4}", "\\PC{0,4}"), 0..3)
-                .prop_map(|kv| {
-                    let m: Map<String, Value> = kv.into_iter().map(|(k, v)| (k, Value::from(v))).collect();
-                    Value::String(Value::Object(m).to_string())
-                }),
+            proptest::collection::vec(("[a-z]{1,4}", "\\PC{0,4}"), 0..3).prop_map(|kv| {
+                let m: Map<String, Value> = kv.into_iter().map(|(k, v)| (k, Value::from(v))).collect();
+                Value::String(Value::Object(m).to_string())
+            }),
         ]
     })
     .boxed()
@@ -125,7 +138,10 @@ fn action() -> impl Strategy<Value = Action> {
         .prop_map(|m| m.into_iter().collect::<Map<String, Value>>());
     // An answer without a call has some text (empty output is a format failure).
     (text, proptest::option::of((word, args)))
-        .prop_map(|(text, call)| Action::Turn { text, call: call.map(|(name, arguments)| ToolCall { name, arguments }) })
+        .prop_map(|(text, call)| Action::Turn {
+            text,
+            call: call.map(|(name, arguments)| ToolCall { name, arguments }),
+        })
         .prop_filter("an empty answer", |a| !matches!(a, Action::Turn { text, call: None } if text.is_empty()))
 }
 
@@ -257,8 +273,7 @@ fn coach_answer() -> impl Strategy<Value = String> {
     let tool_names = tools().iter().map(|t| t.name.clone()).collect::<Vec<_>>();
     let name = prop_oneof![proptest::sample::select(tool_names).prop_map(Value::from), json_value()];
     let call = (name, json_value()).prop_map(|(n, a)| json!({"name": n, "arguments": a}));
-    let act =
-        (json_value(), proptest::option::of(call)).prop_map(|(t, c)| json!({"text": t, "tool_call": c})).boxed();
+    let act = (json_value(), proptest::option::of(call)).prop_map(|(t, c)| json!({"text": t, "tool_call": c})).boxed();
     let object = (json_value(), json_value(), proptest::option::of(act.clone()), proptest::option::of(act))
         .prop_map(|(step, d, c, r)| json!({"step": step, "diagnosis": d, "correction": c, "recovery": r}));
     prop_oneof![

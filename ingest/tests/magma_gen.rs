@@ -244,10 +244,8 @@ fn a_stage_short_of_parents_relaxes_and_a_task_without_success_stops() {
             assert!(!evs[..at].iter().any(|e| matches!(e, Event::StageStarted(s) if s.node == x.node)));
             // The short stage had received fewer than PARENTS_MIN parents
             // before the relaxation released this one.
-            let before = evs[..at]
-                .iter()
-                .filter(|e| matches!(e, Event::StageStarted(s) if s.stage == x.short_stage))
-                .count();
+            let before =
+                evs[..at].iter().filter(|e| matches!(e, Event::StageStarted(s) if s.stage == x.short_stage)).count();
             assert!(before < PARENTS_MIN, "task {task}: stage {} had {before} parents", x.short_stage);
         }
     }
@@ -327,10 +325,8 @@ fn the_coach_diagnoses_again_while_the_budget_allows() {
         if !r.success {
             continue;
         }
-        let corrections = stage_path(&log, r.leaf)
-            .iter()
-            .filter(|t| log.nodes[&t.child].origin == Origin::CoachCorrection)
-            .count();
+        let corrections =
+            stage_path(&log, r.leaf).iter().filter(|t| log.nodes[&t.child].origin == Origin::CoachCorrection).count();
         deepest = deepest.max(corrections);
     }
     assert!(deepest >= 3, "no successful branch with more than {deepest} corrections");

@@ -283,7 +283,10 @@ pub fn export_sft(
         let position = int(r, "repair_position");
         if position.is_some() {
             let more = text(r, "repair_prompt").ok_or_else(|| {
-                Error::Usage(format!("repair step {position:?} of intervention {:?} has no prompt", r.get("intervention")))
+                Error::Usage(format!(
+                    "repair step {position:?} of intervention {:?} has no prompt",
+                    r.get("intervention")
+                ))
             })?;
             let more: Vec<ChatMessage> = serde_json::from_str(&more)
                 .map_err(|e| Error::Usage(format!("prompt of repair step {position:?}: {e}")))?;

@@ -504,10 +504,9 @@ fn check_row(row: &Row, run: &str, task: &Task, replay: &mut TaskReplay, success
                         repair = Some(r);
                     }
                     Some(_) => lineage(format!("origin {origin:?} on a repair step")),
-                    None => lineage(format!(
-                        "intervention {i} has no repair step {} from node {node_id}",
-                        shown(position)
-                    )),
+                    None => {
+                        lineage(format!("intervention {i} has no repair step {} from node {node_id}", shown(position)))
+                    }
                 }
             }
             Some(iv) if child.is_none() => {

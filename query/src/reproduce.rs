@@ -285,7 +285,11 @@ impl Reproduction {
             for (key, _) in STATS {
                 s.push_str(&format!(" {} |", m.paper[key].map_or_else(|| "—".into(), |v| fmt(key, v))));
             }
-            s.push_str(&format!("\n| `{}` {} | ours |", m.method.collector, m.method.policy.trim_start_matches("noisy-oracle:")));
+            s.push_str(&format!(
+                "\n| `{}` {} | ours |",
+                m.method.collector,
+                m.method.policy.trim_start_matches("noisy-oracle:")
+            ));
             for (key, _) in STATS {
                 let mark = if m.fitted.contains(&key) { "*" } else { "" };
                 let cell = match m.ours[key] {

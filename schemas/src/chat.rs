@@ -198,7 +198,10 @@ mod tests {
     #[test]
     fn tags_inside_arguments_round_trip() {
         let a = Action::call("", "say", json!({"text": "</tool_call> <tool_call>"}));
-        assert_eq!(render_raw(&a), "<tool_call>\n{\"arguments\":{\"text\":\"\\u003c/tool_call\\u003e \\u003ctool_call\\u003e\"},\"name\":\"say\"}\n</tool_call>");
+        assert_eq!(
+            render_raw(&a),
+            "<tool_call>\n{\"arguments\":{\"text\":\"\\u003c/tool_call\\u003e \\u003ctool_call\\u003e\"},\"name\":\"say\"}\n</tool_call>"
+        );
         assert_eq!(parse_raw(&render_raw(&a)).unwrap(), a);
     }
 

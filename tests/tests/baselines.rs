@@ -133,7 +133,8 @@ fn no_coach_is_best_of_n_with_the_small_policy_whatever_coach_says() {
     // It retries; it does not branch.
     let bad = scratch("nocoach-b2");
     let l = bad.to_str().unwrap();
-    let r = run(BIN, &["gen", "--lake", l, "--run", "x", "--tasks", "2", "--collector", "no-coach", "--branching", "2"]);
+    let r =
+        run(BIN, &["gen", "--lake", l, "--run", "x", "--tasks", "2", "--collector", "no-coach", "--branching", "2"]);
     assert_one_line_error(&r, "no --branching");
     assert!(!bad.exists(), "a refused gen created {}", bad.display());
 }

@@ -81,7 +81,10 @@ fn best_of_n_retries_failed_subgoals_from_their_start_and_does_not_depend_on_job
     for (task, stages) in &starts {
         for (i, &(stage, node)) in stages.iter().enumerate() {
             let tries = attempts.get(&node).unwrap_or_else(|| panic!("task {task} stage {stage}: no attempt"));
-            assert!(!tries.is_empty() && tries.len() <= BEST_OF_N_ATTEMPTS as usize, "task {task} stage {stage}: {tries:?}");
+            assert!(
+                !tries.is_empty() && tries.len() <= BEST_OF_N_ATTEMPTS as usize,
+                "task {task} stage {stage}: {tries:?}"
+            );
             for (k, &(s, _, _, child)) in tries.iter().enumerate() {
                 assert_eq!(s, stage);
                 assert_eq!(parent[&child], node, "every attempt starts at the stage-start node");

@@ -685,10 +685,7 @@ fn a_server_that_dies_stops_the_run_and_resume_finishes_it_as_if_uninterrupted()
     // fails its stage within fewer calls than the bound, so the batch ends
     // in failures that are not yet an outage. It is held back from its
     // commit, then dropped when batch 2 reaches the bound.
-    let requests = run_events(&a, "d")
-        .iter()
-        .filter(|e| matches!(e, Event::ModelCall(m) if m.task < 7))
-        .count();
+    let requests = run_events(&a, "d").iter().filter(|e| matches!(e, Event::ModelCall(m) if m.task < 7)).count();
     let up = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(true));
     let answered = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0));
     let (u, n) = (up.clone(), answered.clone());

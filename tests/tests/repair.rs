@@ -199,7 +199,15 @@ fn autotraj_repairs_each_failed_expert_trajectory_once_without_executing() {
             assert_eq!((r.node, r.stage, r.task), (c.node, iv.stage, iv.task));
             let first = &r.prompt[0];
             assert_eq!(first.role, "assistant");
-            assert_eq!(first, &magma_schemas::chat::action_message(&c.action, "", &first.tool_calls.first().map_or(String::new(), |t| t.id.clone())), "{r:?}");
+            assert_eq!(
+                first,
+                &magma_schemas::chat::action_message(
+                    &c.action,
+                    "",
+                    &first.tool_calls.first().map_or(String::new(), |t| t.id.clone())
+                ),
+                "{r:?}"
+            );
             if i > 0 {
                 assert!(r.prompt.starts_with(&rs[i - 1].prompt) && r.prompt.len() > rs[i - 1].prompt.len());
             }

@@ -68,7 +68,8 @@ fn table2_reports_every_method_and_ordering_and_does_not_depend_on_jobs() {
     assert_eq!(json["seeds"], serde_json::json!([9]));
     let methods = json["methods"].as_array().unwrap();
     assert_eq!(methods.len(), 7);
-    let claims: Vec<&str> = json["orderings"].as_array().unwrap().iter().map(|o| o["claim"].as_str().unwrap()).collect();
+    let claims: Vec<&str> =
+        json["orderings"].as_array().unwrap().iter().map(|o| o["claim"].as_str().unwrap()).collect();
     assert_eq!(claims.len(), 9, "{claims:?}");
     assert!(claims.contains(&"MAGMA-GEN's validated share > CLEANER's"), "{claims:?}");
     let mg = methods.iter().find(|m| m["collector"] == "magma-gen").unwrap();
@@ -105,7 +106,8 @@ fn calibrate_from_a_lake_writes_a_profile_gen_can_use_and_bad_input_is_one_line(
     assert!(r.stdout.contains("p_persist") && r.stdout.contains(&format!("profile -> {o}")), "{}", r.stdout);
     // The estimate is a profile the stand-in reads.
     let policy = format!("noisy-oracle:{o}");
-    let r = run(BIN, &["gen", "--lake", l, "--run", "m", "--collector", "best-of-n", "--tasks", "3", "--policy", &policy]);
+    let r =
+        run(BIN, &["gen", "--lake", l, "--run", "m", "--collector", "best-of-n", "--tasks", "3", "--policy", &policy]);
     assert_eq!(r.code, 0, "{r:?}");
     // Bad input: each a one-line error.
     let r = run(BIN, &["calibrate", "--lake", l, "--run", "nope", "--out", o]);

@@ -37,7 +37,8 @@ fn bad_plans_and_flags_are_refused_before_the_run_exists() {
     let lake = dir.join("lake");
     let plan = |name: &str, block: &str| {
         let p = dir.join(name);
-        std::fs::write(&p, format!("name = \"p\"\n[[block]]\nname = \"b\"\ntasks = 2\nsteps_cap = 12\n{block}")).unwrap();
+        std::fs::write(&p, format!("name = \"p\"\n[[block]]\nname = \"b\"\ntasks = 2\nsteps_cap = 12\n{block}"))
+            .unwrap();
         p.to_str().unwrap().to_string()
     };
     let unknown_variant = plan("variant.toml", "scenario = \"laundry\"\nvariant = \"team\"\n");
@@ -45,7 +46,10 @@ fn bad_plans_and_flags_are_refused_before_the_run_exists() {
     let all_with_variant = plan("all.toml", "scenario = \"all\"\nvariant = \"team\"\n");
     let unknown_scenario = plan("mars.toml", "scenario = \"mars\"\n");
     for (args, needle) in [
-        (vec!["--plan", unknown_variant.as_str()], "variant.toml: block \"b\": scenario laundry has no task block \"team\""),
+        (
+            vec!["--plan", unknown_variant.as_str()],
+            "variant.toml: block \"b\": scenario laundry has no task block \"team\"",
+        ),
         (vec!["--plan", both.as_str()], "both.toml: block \"b\": a block has a variant or a preset, not both"),
         (vec!["--plan", all_with_variant.as_str()], "takes no variant or preset"),
         (vec!["--plan", unknown_scenario.as_str()], "unknown scenario \"mars\" (one of: warehouse_sorting"),
@@ -65,7 +69,10 @@ fn bad_plans_and_flags_are_refused_before_the_run_exists() {
     let r = run(BIN, &["gen", "--lake", s(&lake), "--run", "r", "--collector", "rollout", "--plan", &good]);
     assert_eq!(r.code, 0, "{r:?}");
     // `magma eval --limit 0` is a plan of no task.
-    let r = run(BIN, &["eval", "--policy", "noisy-oracle:large", "--suite", "held-out", "--limit", "0", "--lake", s(&lake)]);
+    let r = run(
+        BIN,
+        &["eval", "--policy", "noisy-oracle:large", "--suite", "held-out", "--limit", "0", "--lake", s(&lake)],
+    );
     assert_one_line_error(&r, "a plan has 1 to 10000000 tasks, this one 0");
     std::fs::remove_dir_all(&dir).unwrap();
 }
@@ -82,13 +89,20 @@ fn resume_with_other_settings_names_each_key_old_and_new() {
         args.push("--resume");
         args.extend_from_slice(extra);
         let r = run(BIN, &args);
-        assert_one_line_error(&r, &format!("run \"r\" was started with other settings: {want}; resume it with the same ones"));
+        assert_one_line_error(
+            &r,
+            &format!("run \"r\" was started with other settings: {want}; resume it with the same ones"),
+        );
         assert!(r.stderr.len() < 600, "{} bytes: {}", r.stderr.len(), r.stderr);
     };
     check(&["--seed", "2"], "seed: 1 -> 2 (--seed)");
     check(&["--seed", "1", "--batch-tasks", "4"], "batch_tasks: 8 -> 4 (--batch-tasks)");
-    check(&["--seed", "1", "--no-injection", "--policy", "noisy-oracle:large"], "policy: \"noisy-oracle:small\" -> \"noisy-oracle:large\" (--policy); injection: true -> false (--no-injection)");
-    let args: Vec<&str> = base.iter().map(|a| if *a == "7" { "9" } else { a }).chain(["--resume", "--seed", "1"]).collect();
+    check(
+        &["--seed", "1", "--no-injection", "--policy", "noisy-oracle:large"],
+        "policy: \"noisy-oracle:small\" -> \"noisy-oracle:large\" (--policy); injection: true -> false (--no-injection)",
+    );
+    let args: Vec<&str> =
+        base.iter().map(|a| if *a == "7" { "9" } else { a }).chain(["--resume", "--seed", "1"]).collect();
     assert_one_line_error(
         &run(BIN, &args),
         "plan.name: \"round-robin-7\" -> \"round-robin-9\" (--plan or --tasks); plan.block[0].tasks: 7 -> 9 (--plan or --tasks)",
@@ -103,7 +117,8 @@ fn a_long_campaign_is_described_in_constant_space() {
     let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
     let lake = scratch("long");
     let policy = format!("openai:http://127.0.0.1:{port}/v1#m");
-    let args = ["gen", "--lake", s(&lake), "--run", "r", "--collector", "rollout", "--tasks", "10000000", "--policy", &policy];
+    let args =
+        ["gen", "--lake", s(&lake), "--run", "r", "--collector", "rollout", "--tasks", "10000000", "--policy", &policy];
     let r = magma_tests::run_env(BIN, &args, &[("MAGMA_OPENAI_RETRIES", "0"), ("MAGMA_OPENAI_FAILURES_MAX", "2")]);
     assert_one_line_error(&r, "0 of 1250000 batches committed");
     let bytes = std::fs::metadata(lake.join("runs/r/run.json")).unwrap().len();
@@ -123,8 +138,13 @@ fn closed_stdout(args: &[&str]) -> (Option<i32>, String) {
 /// The first line a command printed and how it ended once that reader went
 /// away (`magma ... | head -1`).
 fn head_1(args: &[&str]) -> (String, Option<i32>, String) {
-    let mut child =
-        Command::new(BIN).args(args).stdin(Stdio::null()).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+    let mut child = Command::new(BIN)
+        .args(args)
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
     let mut line = String::new();
     BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
     let out = child.wait_with_output().unwrap();
@@ -136,10 +156,12 @@ fn every_command_that_prints_ends_quietly_on_a_closed_pipe() {
     let dir = scratch("pipe");
     let lake = dir.join("lake");
     let l = s(&lake);
-    let r = run(BIN, &["gen", "--lake", l, "--run", "r", "--collector", "magma-gen", "--tasks", "7", "--branching", "2"]);
+    let r =
+        run(BIN, &["gen", "--lake", l, "--run", "r", "--collector", "magma-gen", "--tasks", "7", "--branching", "2"]);
     assert_eq!(r.code, 0, "{r:?}");
     let node = "4294967297";
-    let (sft, eval_lake, demo_lake, demo_out) = (dir.join("sft"), dir.join("eval"), dir.join("demo"), dir.join("demo-sft"));
+    let (sft, eval_lake, demo_lake, demo_out) =
+        (dir.join("sft"), dir.join("eval"), dir.join("demo"), dir.join("demo-sft"));
     let big = "SELECT repeat('x', 3000000) AS s";
     let commands: Vec<Vec<&str>> = vec![
         vec!["scenarios"],

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The one setup step of the tests: installs the pinned Python packages that
-# the reader, cross-check and export tests use, each requirements file of
+# the reader, cross-check, export and Spark tests use, each requirements file of
 # tests/python/ into a virtual environment of its own under the cache
 # (outside the clone), reused while the file is unchanged; and Debian's
 # chromium and chromium-driver for the report's browser test, where missing. scripts/test.sh

@@ -348,6 +348,22 @@ enum LakeCommand {
         #[arg(long)]
         repair: bool,
     },
+    /// List the committed files (one absolute path a line): exactly what DuckDB, Polars or Spark
+    /// must read to see the lake `magma query` sees (README: "Outside engines").
+    Files {
+        #[arg(long, value_name = "DIR")]
+        lake: PathBuf,
+        /// Only these runs (repeatable; default every run).
+        #[arg(long)]
+        run: Vec<String>,
+        /// Only this table's Parquet files (`transitions`, ...), or `log` for the MCAP logs.
+        #[arg(long)]
+        table: Option<String>,
+        /// A JSON array instead: run, batch, table, path (in the lake), location (absolute),
+        /// records, bytes, blake3 of each file.
+        #[arg(long)]
+        json: bool,
+    },
     /// Remove a run and all its files; it leaves every reader's view at once. Refused while a
     /// writer holds the run.
     DropRun {
@@ -686,6 +702,27 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Lake { command: LakeCommand::Check { lake, repair } } => lake_check(&lake, repair),
+        Command::Lake { command: LakeCommand::Files { lake, run, table, json } } => {
+            let lake = Lake::open(&lake)?;
+            let root = magma_ingest::lake::resolve_path(lake.root());
+            let files = lake.listing(&run, table.as_deref())?;
+            if json {
+                let rows: Vec<serde_json::Value> = files
+                    .iter()
+                    .map(|f| {
+                        let mut v = serde_json::to_value(f).expect("listed file");
+                        v["location"] = root.join(&f.path).display().to_string().into();
+                        v
+                    })
+                    .collect();
+                outln!("{}", serde_json::to_string_pretty(&rows)?);
+            } else {
+                for f in &files {
+                    outln!("{}", root.join(&f.path).display());
+                }
+            }
+            Ok(())
+        }
         Command::Lake { command: LakeCommand::DropRun { lake, run } } => {
             let lake = Lake::open(&lake)?;
             let d = lake.drop_run(&run)?;

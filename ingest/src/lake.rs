@@ -316,6 +316,25 @@ impl Snapshot {
     }
 }
 
+/// One committed file, as `magma lake files` lists it: what an outside
+/// engine (DuckDB, Polars, Spark) must read, and nothing else, to see the
+/// lake a `magma query` started now would see.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize)]
+pub struct ListedFile {
+    pub run: String,
+    pub batch: String,
+    /// The Parquet table, or `log` for the batch's MCAP log.
+    pub table: String,
+    /// Relative to the lake root, as in the commit record.
+    pub path: String,
+    pub records: u64,
+    pub bytes: u64,
+    pub blake3: String,
+}
+
+/// What `Lake::listing` accepts as a table: every Parquet table, and `log`.
+pub const LOG_TABLE: &str = "log";
+
 /// What `Lake::drop_run` removed.
 #[derive(Clone, Debug, Default, PartialEq, Eq)]
 pub struct Dropped {
@@ -565,6 +584,47 @@ impl Lake {
         for run in self.runs()? {
             let commits = self.commits(&run)?;
             out.runs.push((run, commits));
+        }
+        Ok(out)
+    }
+
+    /// The committed files of `runs` (every run when empty), of one table
+    /// (a Parquet table, or `LOG_TABLE`) or all, in snapshot order (run,
+    /// batch, file): one snapshot, as a reader takes it, each file checked
+    /// there with its recorded size. A batch is listed whole or not at all;
+    /// nothing of a run being written past its last commit, nothing stray.
+    pub fn listing(&self, runs: &[String], table: Option<&str>) -> Result<Vec<ListedFile>> {
+        if let Some(t) = table
+            && t != LOG_TABLE
+            && EventKind::from_table(t).is_none()
+        {
+            let mut known: Vec<&str> = EventKind::ALL.iter().map(|k| k.table()).collect();
+            known.sort();
+            return Err(Error::Usage(format!("unknown table {t:?} (tables: {}, and {LOG_TABLE})", known.join(", "))));
+        }
+        for r in runs {
+            self.require_run(r)?;
+        }
+        let snap = self.snapshot()?;
+        let mut out = Vec::new();
+        for (run, commit, f) in snap.files() {
+            if !runs.is_empty() && !runs.iter().any(|r| r == run) {
+                continue;
+            }
+            let t = f.table().map_or(LOG_TABLE, |k| k.table());
+            if table.is_some_and(|want| want != t) {
+                continue;
+            }
+            self.committed_path(f)?;
+            out.push(ListedFile {
+                run: run.to_string(),
+                batch: commit.batch.clone(),
+                table: t.to_string(),
+                path: f.path.clone(),
+                records: f.records,
+                bytes: f.bytes,
+                blake3: f.blake3.clone(),
+            });
         }
         Ok(out)
     }

@@ -364,6 +364,20 @@ enum LakeCommand {
         #[arg(long)]
         json: bool,
     },
+    /// Print the metric views as `CREATE OR REPLACE TEMPORARY VIEW` statements for another SQL
+    /// engine, in the order they build on each other (README: "Outside engines").
+    Views {
+        /// Also define, first, an empty view for each table this lake has no committed file of
+        /// (so the views build on a lake without, say, an `autotraj` run's `repair_steps`).
+        #[arg(long, value_name = "DIR")]
+        lake: Option<PathBuf>,
+        /// duckdb, spark or datafusion.
+        #[arg(long, default_value = "duckdb")]
+        dialect: String,
+        /// A JSON array of {"name", "sql"} instead (statements without their `;`).
+        #[arg(long)]
+        json: bool,
+    },
     /// Remove a run and all its files; it leaves every reader's view at once. Refused while a
     /// writer holds the run.
     DropRun {
@@ -719,6 +733,31 @@ fn run(cli: Cli) -> Result<()> {
             } else {
                 for f in &files {
                     outln!("{}", root.join(&f.path).display());
+                }
+            }
+            Ok(())
+        }
+        Command::Lake { command: LakeCommand::Views { lake, dialect, json } } => {
+            let Some(d) = magma_query::views::Dialect::parse(&dialect) else {
+                bail!("unknown dialect {dialect:?} (duckdb, spark, datafusion)");
+            };
+            let mut views: Vec<(String, String)> = Vec::new();
+            if let Some(lake) = lake {
+                let files = Lake::open(&lake)?.listing(&[], None)?;
+                for kind in magma_schemas::events::EventKind::ALL {
+                    if !files.iter().any(|f| f.table == kind.table()) {
+                        views.push((kind.table().to_string(), magma_query::views::empty_table_statement(kind, d)));
+                    }
+                }
+            }
+            views.extend(magma_query::views::create_statements(d).into_iter().map(|(n, s)| (n.to_string(), s)));
+            if json {
+                let rows: Vec<serde_json::Value> =
+                    views.iter().map(|(name, sql)| serde_json::json!({"name": name, "sql": sql})).collect();
+                outln!("{}", serde_json::to_string_pretty(&rows)?);
+            } else {
+                for (name, sql) in &views {
+                    outln!("-- {name}\n{sql};\n");
                 }
             }
             Ok(())

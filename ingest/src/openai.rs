@@ -19,7 +19,13 @@
 //! campaign stops. Every
 //! call's `Exchange` (the request body, every attempt, the final raw body,
 //! wall-clock latency, token counts) goes into its model-call event. The API
-//! key goes into the `Authorization` header only, never into an exchange.
+//! key goes into the `Authorization` header only, never into an exchange,
+//! and a URL with credentials in it is refused.
+//!
+//! Transport: `http://` or `https://` (rustls with the ring provider). https
+//! trusts the system's CA bundle (`SSL_CERT_FILE` or `SYSTEM_CA_FILES`; the
+//! compiled-in webpki roots where there is none) plus the certificates of
+//! `MAGMA_CA_FILE`, for a private CA.
 
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
@@ -51,6 +57,14 @@ pub const MAX_TOKENS_ENV: &str = "MAGMA_OPENAI_MAX_TOKENS";
 /// after every retry, 401/403/404) after which the campaign stops; `0`: no
 /// bound, every failure is data.
 pub const FAILURES_ENV: &str = "MAGMA_OPENAI_FAILURES_MAX";
+/// A PEM file of root certificates https trusts besides the default ones
+/// (a private CA in front of a self-hosted server).
+pub const CA_FILE_ENV: &str = "MAGMA_CA_FILE";
+/// The system's CA bundle, first found: `SSL_CERT_FILE`, then these (Debian
+/// and Ubuntu, Fedora and RHEL, Alpine and macOS). With none, https trusts
+/// the webpki roots (Mozilla's list, compiled in).
+pub const SYSTEM_CA_FILES: &[&str] =
+    &["/etc/ssl/certs/ca-certificates.crt", "/etc/pki/tls/certs/ca-bundle.crt", "/etc/ssl/cert.pem"];
 /// `0`: send no `tools` and render the history as plain text (tool calls as
 /// `<tool_call>` text, tool feedback as user turns), for servers without
 /// tool calling; the system prompt lists the tools either way.
@@ -86,15 +100,26 @@ impl Endpoint {
         if model.is_empty() {
             return Err(usage("empty model name"));
         }
-        if url.starts_with("https://") {
-            return Err(usage(
-                "this build speaks plain http only (no TLS); serve the model on loopback or a private network",
-            ));
+        let authority = match url.strip_prefix("http://").or_else(|| url.strip_prefix("https://")) {
+            Some(rest) => rest.split('/').next().unwrap_or(""),
+            None => return Err(usage("the base URL must start with http:// or https://")),
+        };
+        if authority.is_empty() {
+            return Err(usage("the base URL has no host"));
         }
-        if !url.starts_with("http://") || url.len() <= "http://".len() {
-            return Err(usage("the base URL must start with http://"));
+        // The spec is logged in every model call: a key in it would be too
+        // (and this error does not echo it).
+        if authority.contains('@') {
+            return Err(Error::Usage(format!(
+                "a model spec holds credentials in its URL (user:key@host): put the API key in {} instead",
+                API_KEY_ENV[0]
+            )));
         }
         Ok(Endpoint { base_url: url.trim_end_matches('/').to_string(), model: model.to_string() })
+    }
+
+    pub fn is_https(&self) -> bool {
+        self.base_url.starts_with("https://")
     }
 
     pub fn url(&self) -> String {
@@ -121,6 +146,8 @@ pub struct Settings {
     /// Not in `run.json`: it shapes no committed data, so a run may be
     /// resumed with another bound.
     pub failures_max: u32,
+    /// `MAGMA_CA_FILE`: extra roots for https. Not in `run.json` either.
+    pub ca_file: Option<std::path::PathBuf>,
 }
 
 impl Default for Settings {
@@ -133,6 +160,7 @@ impl Default for Settings {
             max_tokens: MAX_TOKENS_DEFAULT,
             tools: true,
             failures_max: crate::health::FAILURES_MAX_DEFAULT,
+            ca_file: None,
         }
     }
 }
@@ -169,6 +197,7 @@ impl Settings {
                 Ok(v) => return Err(Error::Usage(format!("{TOOLS_ENV}={v:?}: expected 0 or 1"))),
             },
             failures_max: env_num(FAILURES_ENV)?.unwrap_or(d.failures_max),
+            ca_file: std::env::var_os(CA_FILE_ENV).filter(|v| !v.is_empty()).map(Into::into),
         })
     }
 
@@ -225,21 +254,79 @@ pub struct Client {
     health: Health,
 }
 
+/// The PEM certificates of `path`, for a one-line error naming `what`.
+fn pem_certs(path: &std::path::Path, what: &str) -> Result<Vec<ureq::tls::Certificate<'static>>> {
+    let bad = |m: String| Error::Usage(format!("{what} {}: {m}", path.display()));
+    let bytes = std::fs::read(path).map_err(|e| bad(e.to_string()))?;
+    let mut certs = Vec::new();
+    for item in ureq::tls::parse_pem(&bytes) {
+        match item.map_err(|e| bad(format!("not PEM: {e}")))? {
+            ureq::tls::PemItem::Certificate(c) => certs.push(c),
+            _ => {}
+        }
+    }
+    if certs.is_empty() {
+        return Err(bad("no certificate in it".into()));
+    }
+    Ok(certs)
+}
+
+/// The roots https trusts: the system's bundle (`SSL_CERT_FILE` or the
+/// first of `SYSTEM_CA_FILES`), else the webpki roots; plus `ca_file`'s.
+pub fn root_certs(ca_file: Option<&std::path::Path>) -> Result<Vec<ureq::tls::Certificate<'static>>> {
+    let system = std::env::var_os("SSL_CERT_FILE")
+        .filter(|v| !v.is_empty())
+        .map(std::path::PathBuf::from)
+        .or_else(|| SYSTEM_CA_FILES.iter().map(std::path::PathBuf::from).find(|p| p.is_file()));
+    let mut certs = match system {
+        Some(p) => pem_certs(&p, "the system CA bundle")?,
+        None => webpki_root_certs::TLS_SERVER_ROOT_CERTS
+            .iter()
+            .map(|c| ureq::tls::Certificate::from_der(c.as_ref()).to_owned())
+            .collect(),
+    };
+    if let Some(p) = ca_file {
+        certs.extend(pem_certs(p, CA_FILE_ENV)?);
+    }
+    Ok(certs)
+}
+
+/// An agent for `settings`: ring as rustls's provider, `roots` trusted.
+fn agent(settings: &Settings, roots: Option<Vec<ureq::tls::Certificate<'static>>>) -> ureq::Agent {
+    let mut config = ureq::Agent::config_builder()
+        .timeout_global(Some(settings.timeout))
+        .http_status_as_error(false)
+        // Keep a connection per request in flight (the default keeps 3).
+        .max_idle_connections_per_host(crate::concurrent::CONCURRENCY_MAX)
+        .max_idle_connections(4 * crate::concurrent::CONCURRENCY_MAX);
+    if let Some(roots) = roots {
+        // Deprecated for its lack of post-quantum key exchange; aws-lc-rs
+        // has it but needs cmake, which this machine lacks.
+        #[allow(deprecated)]
+        let ring = rustls::crypto::ring::default_provider();
+        let tls = ureq::tls::TlsConfig::builder()
+            .provider(ureq::tls::TlsProvider::Rustls)
+            .unversioned_rustls_crypto_provider(std::sync::Arc::new(ring))
+            .root_certs(ureq::tls::RootCerts::Specific(std::sync::Arc::new(roots)))
+            .build();
+        config = config.tls_config(tls);
+    }
+    config.build().into()
+}
+
 impl Client {
     /// A client with the API key from `API_KEY_ENV`.
-    pub fn new(endpoint: Endpoint, settings: Settings) -> Client {
+    pub fn new(endpoint: Endpoint, settings: Settings) -> Result<Client> {
         let key = API_KEY_ENV.iter().find_map(|v| std::env::var(v).ok().filter(|k| !k.is_empty()));
         Client::with_key(endpoint, settings, key)
     }
 
-    pub fn with_key(endpoint: Endpoint, settings: Settings, key: Option<String>) -> Client {
-        let agent: ureq::Agent = ureq::Agent::config_builder()
-            .timeout_global(Some(settings.timeout))
-            .http_status_as_error(false)
-            .build()
-            .into();
+    /// Fails only on an https endpoint whose roots cannot be read.
+    pub fn with_key(endpoint: Endpoint, settings: Settings, key: Option<String>) -> Result<Client> {
+        let roots = if endpoint.is_https() { Some(root_certs(settings.ca_file.as_deref())?) } else { None };
+        let agent = agent(&settings, roots);
         let health = Health::new(&endpoint.name(), settings.failures_max);
-        Client { endpoint, settings, agent, key, health }
+        Ok(Client { endpoint, settings, agent, key, health })
     }
 
     /// Whether the endpoint is up (endpoint failures in a row).
@@ -484,7 +571,7 @@ pub struct OpenAiPolicy {
 
 impl OpenAiPolicy {
     pub fn parse(spec: &str) -> Result<OpenAiPolicy> {
-        Ok(OpenAiPolicy { client: Client::new(Endpoint::parse(spec)?, Settings::from_env()?) })
+        Ok(OpenAiPolicy { client: Client::new(Endpoint::parse(spec)?, Settings::from_env()?)? })
     }
 
     /// The request body for one sample: the policy prompt as the system
@@ -738,7 +825,7 @@ pub fn parse_repair(answer: &str, tools: &[ToolSpec]) -> (Vec<Action>, Option<St
 
 impl OpenAiCoach {
     pub fn parse(spec: &str) -> Result<OpenAiCoach> {
-        Ok(OpenAiCoach { client: Client::new(Endpoint::parse(spec)?, Settings::from_env()?) })
+        Ok(OpenAiCoach { client: Client::new(Endpoint::parse(spec)?, Settings::from_env()?)? })
     }
 
     fn ask(
@@ -852,7 +939,7 @@ pub struct OpenAiSimUser {
 
 impl OpenAiSimUser {
     pub fn parse(spec: &str) -> Result<OpenAiSimUser> {
-        Ok(OpenAiSimUser { client: Client::new(Endpoint::parse(spec)?, Settings::from_env()?) })
+        Ok(OpenAiSimUser { client: Client::new(Endpoint::parse(spec)?, Settings::from_env()?)? })
     }
 }
 
@@ -903,9 +990,12 @@ mod tests {
         assert_eq!(e.name(), "openai:http://127.0.0.1:8000/v1#qwen3-4b");
         // A model name may itself hold '#'-free tags like ':'.
         assert_eq!(Endpoint::parse("openai:http://h:11434/v1#qwen3:4b").unwrap().model, "qwen3:4b");
-        for bad in ["openai:http://h/v1", "openai:http://h/v1#", "openai:ftp://h#m", "openai:https://h/v1#m", "x"] {
+        assert!(Endpoint::parse("openai:https://api.example/v1#m").unwrap().is_https());
+        for bad in ["openai:http://h/v1", "openai:http://h/v1#", "openai:ftp://h#m", "openai:https://#m", "x"] {
             assert!(Endpoint::parse(bad).is_err(), "{bad}");
         }
+        let e = Endpoint::parse("openai:https://u:sk-secret@h/v1#m").unwrap_err().to_string();
+        assert!(e.contains("credentials in its URL") && !e.contains("sk-secret"), "{e}");
     }
 
     #[test]

@@ -1,14 +1,15 @@
 //! A scripted OpenAI-compatible server on loopback, for the tests and the
 //! throughput benchmark: `127.0.0.1:0`, one thread per connection, one
-//! request per connection (`Connection: close`). A responder decides each
-//! reply from the request's index and body; every request is recorded with
-//! its `Authorization` header.
+//! request per connection (`Connection: close`), plain http or, with
+//! `start_tls`, https with the certificate the caller gives. A responder
+//! decides each reply from the request's index and body; every request is
+//! recorded with its `Authorization` header and arrival time.
 
 use std::io::{BufRead, BufReader, Read, Write};
 use std::net::{TcpListener, TcpStream};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use serde_json::{Value, json};
 
@@ -34,12 +35,15 @@ pub enum Reply {
 pub struct Received {
     pub body: Value,
     pub authorization: Option<String>,
+    /// When its body had been read.
+    pub at: Instant,
 }
 
 type Responder = dyn Fn(usize, &Value) -> Reply + Send + Sync;
 
 pub struct Stub {
     port: u16,
+    tls: bool,
     stop: Arc<AtomicBool>,
     received: Arc<Mutex<Vec<Received>>>,
     accept: Option<std::thread::JoinHandle<()>>,
@@ -76,15 +80,14 @@ fn render(reply: &Reply) -> (u16, String, Option<u64>) {
     }
 }
 
-fn serve(mut stream: TcpStream, n: usize, responder: &Responder, received: &Mutex<Vec<Received>>) {
-    let _ = stream.set_nodelay(true);
-    let mut reader = BufReader::new(stream.try_clone().expect("clone stream"));
+fn serve<S: Read + Write>(stream: S, n: usize, responder: &Responder, received: &Mutex<Vec<Received>>) -> Option<S> {
+    let mut reader = BufReader::new(stream);
     let mut len = 0usize;
     let mut auth = None;
     loop {
         let mut line = String::new();
         if reader.read_line(&mut line).unwrap_or(0) == 0 {
-            return;
+            return None;
         }
         let l = line.trim_end();
         if l.is_empty() {
@@ -100,11 +103,11 @@ fn serve(mut stream: TcpStream, n: usize, responder: &Responder, received: &Mute
     }
     let mut body = vec![0u8; len];
     if reader.read_exact(&mut body).is_err() {
-        return;
+        return None;
     }
     let body: Value = serde_json::from_slice(&body).unwrap_or(Value::Null);
     let reply = responder(n, &body);
-    received.lock().expect("lock").push(Received { body, authorization: auth });
+    received.lock().expect("lock").push(Received { body, authorization: auth, at: Instant::now() });
     let mut r = &reply;
     while let Reply::Delay(d, inner) = r {
         std::thread::sleep(*d);
@@ -118,14 +121,31 @@ fn serve(mut stream: TcpStream, n: usize, responder: &Responder, received: &Mute
     );
     // One write, so no small-segment stall; the client may have given up (a
     // timeout): a broken pipe is fine.
+    let mut stream = reader.into_inner();
     let _ = stream.write_all(format!("{head}{text}").as_bytes());
     let _ = stream.flush();
+    Some(stream)
 }
 
 impl Stub {
     /// Starts a stub whose `responder(index, body)` picks each reply;
     /// `index` counts requests in arrival order from 0.
     pub fn start(responder: impl Fn(usize, &Value) -> Reply + Send + Sync + 'static) -> Stub {
+        Stub::start_with(None, responder)
+    }
+
+    /// An https stub presenting `tls`'s certificate.
+    pub fn start_tls(
+        tls: Arc<rustls::ServerConfig>,
+        responder: impl Fn(usize, &Value) -> Reply + Send + Sync + 'static,
+    ) -> Stub {
+        Stub::start_with(Some(tls), responder)
+    }
+
+    fn start_with(
+        tls: Option<Arc<rustls::ServerConfig>>,
+        responder: impl Fn(usize, &Value) -> Reply + Send + Sync + 'static,
+    ) -> Stub {
         let listener = TcpListener::bind("127.0.0.1:0").expect("bind loopback");
         let port = listener.local_addr().expect("addr").port();
         let stop = Arc::new(AtomicBool::new(false));
@@ -133,25 +153,42 @@ impl Stub {
         let responder: Arc<Responder> = Arc::new(responder);
         let count = Arc::new(AtomicUsize::new(0));
         let (s, r) = (stop.clone(), received.clone());
+        let is_tls = tls.is_some();
         let accept = std::thread::spawn(move || {
             for stream in listener.incoming() {
                 if s.load(Ordering::SeqCst) {
                     break;
                 }
                 let Ok(stream) = stream else { continue };
-                let (responder, r, count) = (responder.clone(), r.clone(), count.clone());
+                let (responder, r, count, tls) = (responder.clone(), r.clone(), count.clone(), tls.clone());
                 std::thread::spawn(move || {
+                    let _ = stream.set_nodelay(true);
                     let n = count.fetch_add(1, Ordering::SeqCst);
-                    serve(stream, n, responder.as_ref(), &r)
+                    match tls {
+                        None => {
+                            serve(stream, n, responder.as_ref(), &r);
+                        }
+                        Some(cfg) => {
+                            let Ok(conn) = rustls::ServerConnection::new(cfg) else { return };
+                            // A client that refuses the certificate ends the
+                            // handshake: `serve` then reads nothing.
+                            if let Some(mut s) =
+                                serve(rustls::StreamOwned::new(conn, stream), n, responder.as_ref(), &r)
+                            {
+                                s.conn.send_close_notify();
+                                let _ = s.flush();
+                            }
+                        }
+                    }
                 });
             }
         });
-        Stub { port, stop, received, accept: Some(accept) }
+        Stub { port, tls: is_tls, stop, received, accept: Some(accept) }
     }
 
     /// The base URL to put in `openai:<base-url>#<model>`.
     pub fn base_url(&self) -> String {
-        format!("http://127.0.0.1:{}/v1", self.port)
+        format!("{}://127.0.0.1:{}/v1", if self.tls { "https" } else { "http" }, self.port)
     }
 
     /// The requests received so far, in the order they were answered.

@@ -3,9 +3,9 @@
 //! errors, timeouts, 429 and 5xx but not on 400; tool-call, text
 //! `<tool_call>` and garbage replies; the policy, coach and SimUser through
 //! `magma gen`, with every request accounted for in the log, the API key
-//! nowhere in the lake, replay without the server, and `--concurrency`
-//! leaving the lake's structure (or, for a deterministic policy, its bytes)
-//! unchanged. An opt-in smoke test (`MAGMA_SMOKE_LLM=1`) runs a real small
+//! nowhere in the lake, https against a CA the test makes, replay without
+//! the server, and `--concurrency` leaving the lake's structure (or, for a
+//! deterministic policy, its bytes) unchanged. An opt-in smoke test (`MAGMA_SMOKE_LLM=1`) runs a real small
 //! model served by llama.cpp's server.
 
 use std::collections::BTreeMap;
@@ -34,7 +34,7 @@ fn settings(retries: u32) -> Settings {
 
 fn client(stub: &Stub, retries: u32) -> Client {
     let ep = Endpoint::parse(&format!("openai:{}#stub-model", stub.base_url())).unwrap();
-    Client::with_key(ep, settings(retries), Some(KEY.into()))
+    Client::with_key(ep, settings(retries), Some(KEY.into())).unwrap()
 }
 
 fn ok_text(t: &str) -> Reply {
@@ -518,9 +518,9 @@ fn bad_specs_are_one_line_errors() {
     let lake = scratch("bad");
     let l = lake.to_str().unwrap();
     for (flag, value, needle) in [
-        ("--policy", "openai:https://api.example/v1#m", "plain http only"),
+        ("--policy", "openai:https://user:sk-in-url@api.example/v1#m", "credentials in its URL"),
         ("--policy", "openai:http://127.0.0.1:1/v1", "no #<model>"),
-        ("--coach", "openai:nope#m", "must start with http://"),
+        ("--coach", "openai:nope#m", "must start with http:// or https://"),
         ("--simuser", "chatty", "unknown simuser"),
     ] {
         let mut args = vec!["gen", "--lake", l, "--run", "x", "--collector", "magma-gen", "--tasks", "1"];
@@ -620,7 +620,7 @@ fn endpoint_failures_in_a_row_take_the_endpoint_down_and_later_calls_are_not_sen
         let script = replies.clone();
         let stub = Stub::start(move |i, _| script.get(i).cloned().unwrap_or(Reply::Text("ok".into())));
         let ep = Endpoint::parse(&format!("openai:{}#m", stub.base_url())).unwrap();
-        let c = Client::with_key(ep, Settings { failures_max: bound, ..settings(0) }, None);
+        let c = Client::with_key(ep, Settings { failures_max: bound, ..settings(0) }, None).unwrap();
         for _ in 0..replies.len() {
             let _ = c.chat(json!({}));
         }
@@ -682,10 +682,7 @@ fn a_server_that_dies_stops_the_run_and_resume_finishes_it_as_if_uninterrupted()
     // fails its stage within fewer calls than the bound, so the batch ends
     // in failures that are not yet an outage. It is held back from its
     // commit, then dropped when batch 2 reaches the bound.
-    let requests = run_events(&a, "d")
-        .iter()
-        .filter(|e| matches!(e, Event::ModelCall(m) if m.task < 7))
-        .count();
+    let requests = run_events(&a, "d").iter().filter(|e| matches!(e, Event::ModelCall(m) if m.task < 7)).count();
     let up = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(true));
     let answered = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0));
     let (u, n) = (up.clone(), answered.clone());
@@ -784,5 +781,95 @@ fn a_dead_policy_coach_or_simuser_endpoint_is_a_one_line_error() {
         assert!(r.stderr.contains("0 of 1 batches committed"), "{}", r.stderr);
     }
     let r = magma(&["lake", "check", "--lake", l]);
+    assert_eq!(r.code, 0, "{r:?}");
+}
+
+/// A CA made for the test, and an https stub on 127.0.0.1 whose certificate
+/// it signed; the CA's PEM file in `dir`.
+fn tls_stub(
+    dir: &Path,
+    responder: impl Fn(usize, &Value) -> Reply + Send + Sync + 'static,
+) -> (Stub, std::path::PathBuf) {
+    use rcgen::{BasicConstraints, CertificateParams, IsCa, Issuer, KeyPair, KeyUsagePurpose};
+    let mut ca = CertificateParams::new(Vec::new()).unwrap();
+    ca.is_ca = IsCa::Ca(BasicConstraints::Unconstrained);
+    ca.key_usages = vec![KeyUsagePurpose::KeyCertSign, KeyUsagePurpose::DigitalSignature];
+    ca.distinguished_name.push(rcgen::DnType::CommonName, "magma test CA");
+    let ca_key = KeyPair::generate().unwrap();
+    let ca_cert = ca.self_signed(&ca_key).unwrap();
+    let issuer = Issuer::new(ca, ca_key);
+    let leaf = CertificateParams::new(vec!["127.0.0.1".to_string(), "localhost".to_string()]).unwrap();
+    let leaf_key = KeyPair::generate().unwrap();
+    let leaf_cert = leaf.signed_by(&leaf_key, &issuer).unwrap();
+    #[allow(deprecated)]
+    let ring = rustls::crypto::ring::default_provider();
+    let config = rustls::ServerConfig::builder_with_provider(std::sync::Arc::new(ring))
+        .with_safe_default_protocol_versions()
+        .unwrap()
+        .with_no_client_auth()
+        .with_single_cert(
+            vec![leaf_cert.der().clone(), ca_cert.der().clone()],
+            rustls::pki_types::PrivateKeyDer::Pkcs8(leaf_key.serialize_der().into()),
+        )
+        .unwrap();
+    std::fs::create_dir_all(dir).unwrap();
+    let pem = dir.join("ca.pem");
+    std::fs::write(&pem, ca_cert.pem()).unwrap();
+    (Stub::start_tls(std::sync::Arc::new(config), responder), pem)
+}
+
+#[test]
+fn https_with_a_private_ca_and_the_key_in_no_log() {
+    let dir = scratch("https");
+    let (stub, ca) = tls_stub(&dir.join("ca"), |_, body| {
+        if body["tools"].as_array().is_some_and(|t| !t.is_empty()) {
+            by_content(body)
+        } else {
+            Reply::Text("hi".into())
+        }
+    });
+    assert!(stub.base_url().starts_with("https://127.0.0.1:"));
+    let ep = Endpoint::parse(&format!("openai:{}#stub-model", stub.base_url())).unwrap();
+    // Only the system's roots: the self-signed CA is refused, the request
+    // never reaches the server, and the key is in no error.
+    let (ex, r) = Client::with_key(ep.clone(), settings(0), Some(KEY.into())).unwrap().chat(json!({"messages": []}));
+    let e = r.unwrap_err();
+    assert!(e.starts_with("transport: ") && e.to_lowercase().contains("certificate"), "{e}");
+    assert!(!e.contains(KEY) && !serde_json::to_string(&ex.request).unwrap().contains(KEY));
+    assert_eq!(stub.received().len(), 0);
+    // The CA passed as MAGMA_CA_FILE: answered over TLS, with the key in
+    // the Authorization header only.
+    let trusted = Settings { ca_file: Some(ca.clone()), ..settings(0) };
+    let c = Client::with_key(ep.clone(), trusted, Some(KEY.into())).unwrap();
+    let (ex, r) = c.chat(json!({"messages": [{"role": "user", "content": "hi"}]}));
+    assert_eq!(r.unwrap().content, "hi");
+    assert_eq!(ex.request["attempts"][0]["status"], 200);
+    assert_eq!(stub.received().len(), 1);
+    assert_eq!(stub.received()[0].authorization.as_deref(), Some(format!("Bearer {KEY}").as_str()));
+    assert!(!serde_json::to_string(&ex.request).unwrap().contains(KEY));
+    // A CA file that is not one: a one-line error before anything is sent.
+    std::fs::write(dir.join("bad.pem"), "not a certificate").unwrap();
+    let bad = Settings { ca_file: Some(dir.join("bad.pem")), ..settings(0) };
+    let e = Client::with_key(ep, bad, None).err().expect("a bad CA file").to_string();
+    assert!(e.contains("MAGMA_CA_FILE") && e.contains("no certificate"), "{e}");
+    // A whole campaign over https: the lake, stdout and stderr never hold
+    // the key, and replay needs no server.
+    let lake = dir.join("lake");
+    let l = lake.to_str().unwrap();
+    let spec = format!("openai:{}#stub-model", stub.base_url());
+    let args = ["gen", "--lake", l, "--run", "h", "--collector", "rollout", "--tasks", "4", "--policy", &spec];
+    let r = magma_env(&args, &[("MAGMA_CA_FILE", ca.to_str().unwrap())]);
+    assert_eq!(r.code, 0, "{r:?}");
+    assert!(!r.stdout.contains(KEY) && !r.stderr.contains(KEY));
+    let calls = run_events(&lake, "h").iter().filter(|e| matches!(e, Event::ModelCall(_))).count();
+    assert!(calls >= 4 && stub.received().len() > calls, "{calls} calls, {} requests", stub.received().len());
+    no_file_contains(&lake, KEY);
+    // Without the CA the campaign stops at its first calls, and says why.
+    let args = ["gen", "--lake", l, "--run", "u", "--collector", "rollout", "--tasks", "4", "--policy", &spec];
+    let r = magma_env(&args, &[("MAGMA_OPENAI_FAILURES_MAX", "2"), ("MAGMA_OPENAI_RETRIES", "0")]);
+    magma_tests::assert_one_line_error(&r, "failed 2 calls in a row");
+    assert!(r.stderr.to_lowercase().contains("certificate") && !r.stderr.contains(KEY), "{}", r.stderr);
+    drop(stub);
+    let r = magma(&["replay", "verify", "--lake", l, "--run", "h"]);
     assert_eq!(r.code, 0, "{r:?}");
 }

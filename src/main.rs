@@ -974,9 +974,15 @@ struct Progress {
     run: String,
     tty: bool,
     t0: Instant,
+    /// Seconds between plain lines (`PROGRESS_LINE_S`, or `MAGMA_PROGRESS_S`).
+    line_s: f64,
     /// (when last drawn, tasks done at the first tick: the rate counts this
     /// invocation's tasks, not those a resumed run had committed)
     state: std::sync::Mutex<(Option<Instant>, Option<u32>)>,
+    /// The served-model counters at the last line, for answers per second.
+    /// (when, answers then, the rate then): redrawn bars keep the rate of
+    /// the last second or more.
+    traffic: std::sync::Mutex<(Instant, u64, f64)>,
 }
 
 const PROGRESS_REDRAW_MS: u128 = 100;
@@ -985,7 +991,41 @@ const PROGRESS_BAR_WIDTH: usize = 24;
 
 impl Progress {
     fn new(run: &str, tty: bool) -> Progress {
-        Progress { run: run.to_string(), tty, t0: Instant::now(), state: std::sync::Mutex::new((None, None)) }
+        let line_s = std::env::var("MAGMA_PROGRESS_S")
+            .ok()
+            .and_then(|v| v.trim().parse::<f64>().ok())
+            .filter(|s| *s > 0.0)
+            .unwrap_or(PROGRESS_LINE_S as f64);
+        let t0 = Instant::now();
+        Progress {
+            run: run.to_string(),
+            tty,
+            t0,
+            line_s,
+            state: std::sync::Mutex::new((None, None)),
+            traffic: std::sync::Mutex::new((t0, 0, 0.0)),
+        }
+    }
+
+    /// `; requests: ...` once a served model has been called: in flight (of
+    /// the `--concurrency` budget), waiting, answers per second since the
+    /// last line, retries, endpoint failures (429s among them).
+    fn requests(&self) -> String {
+        let t = magma_ingest::pool::scheduler().snapshot();
+        if t.answered + t.failures == 0 && t.in_flight == 0 {
+            return String::new();
+        }
+        let mut last = self.traffic.lock().unwrap_or_else(|e| e.into_inner());
+        let now = Instant::now();
+        let window = now.duration_since(last.0).as_secs_f64();
+        if window >= self.line_s.min(1.0) {
+            *last = (now, t.answered, (t.answered - last.1.min(t.answered)) as f64 / window);
+        }
+        let rate = last.2;
+        format!(
+            "; requests: {} in flight of {}, {} waiting, {rate:.1} answered/s, {} retries, {} failures ({} throttled)",
+            t.in_flight, t.limit, t.waiting, t.retries, t.failures, t.throttled
+        )
     }
 
     fn tick(&self, done: u32, total: u32) {
@@ -995,7 +1035,7 @@ impl Progress {
         let due = match (self.tty, st.0) {
             (true, None) => true,
             (true, Some(t)) => now.duration_since(t).as_millis() >= PROGRESS_REDRAW_MS || done == total,
-            (false, last) => now.duration_since(last.unwrap_or(self.t0)).as_secs() >= PROGRESS_LINE_S,
+            (false, last) => now.duration_since(last.unwrap_or(self.t0)).as_secs_f64() >= self.line_s,
         };
         if !due {
             return;
@@ -1012,9 +1052,11 @@ impl Progress {
             let filled =
                 if total == 0 { PROGRESS_BAR_WIDTH } else { done as usize * PROGRESS_BAR_WIDTH / total as usize };
             let bar: String = (0..PROGRESS_BAR_WIDTH).map(|i| if i < filled { '#' } else { '-' }).collect();
-            err!("\r{} [{bar}] {done}/{total} tasks, {}, {rate:.2} tasks/s{eta}\x1b[K", self.run, hms(secs));
+            let req = self.requests();
+            err!("\r{} [{bar}] {done}/{total} tasks, {}, {rate:.2} tasks/s{eta}{req}\x1b[K", self.run, hms(secs));
         } else {
-            errln!("{}: {done}/{total} tasks, {}, {rate:.2} tasks/s{eta}", self.run, hms(secs));
+            let req = self.requests();
+            errln!("{}: {done}/{total} tasks, {}, {rate:.2} tasks/s{eta}{req}", self.run, hms(secs));
         }
     }
 

@@ -43,6 +43,8 @@ pub const BATCH_TASKS: usize = 8;
 /// Bound on `--batch-tasks`: a batch's rows are buffered in memory until it
 /// commits.
 pub const BATCH_TASKS_MAX: usize = 4096;
+/// How often the progress callback runs without a task ending.
+pub const PROGRESS_TICK: std::time::Duration = std::time::Duration::from_secs(1);
 /// Bound on `--jobs`.
 pub const JOBS_MAX: usize = 256;
 /// The collectors this build has.
@@ -231,7 +233,7 @@ fn batch_name(b: usize) -> String {
 }
 
 /// Runs (or, with `resume`, finishes) a collection. `progress(done, total)`
-/// is called as tasks finish.
+/// is called as tasks finish and every `PROGRESS_TICK`.
 pub fn run_collection(
     lake: &Lake,
     cfg: &GenConfig,
@@ -330,7 +332,7 @@ pub fn run_collection(
         }
         Ok(())
     };
-    let outcome: Result<(u64, u64)> = pool.install(|| {
+    let run_batches = || -> Result<(u64, u64)> { pool.install(|| {
         (0..batch_count)
             .into_par_iter()
             .filter(is_pending)
@@ -379,6 +381,24 @@ pub fn run_collection(
                 Ok((n, iv))
             })
             .try_reduce(|| (0, 0), |a, b| Ok((a.0 + b.0, a.1 + b.1)))
+    })};
+    // The progress callback also runs on a clock, so a campaign whose tasks
+    // are long still reports (requests in flight, answers per second).
+    let ticking = (Mutex::new(true), std::sync::Condvar::new());
+    let outcome: Result<(u64, u64)> = std::thread::scope(|s| {
+        s.spawn(|| {
+            let mut on = ticking.0.lock().unwrap_or_else(|e| e.into_inner());
+            while *on {
+                on = ticking.1.wait_timeout(on, PROGRESS_TICK).unwrap_or_else(|e| e.into_inner()).0;
+                if *on {
+                    progress(done.load(Ordering::Relaxed), total);
+                }
+            }
+        });
+        let r = run_batches();
+        *ticking.0.lock().unwrap_or_else(|e| e.into_inner()) = false;
+        ticking.1.notify_all();
+        r
     });
     if let Err(why) = watch.check() {
         let kept = lake.commits(&cfg.run).map_or(0, |c| c.iter().filter(|c| c.batch.starts_with("batch-")).count());

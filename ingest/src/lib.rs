@@ -24,6 +24,7 @@ pub mod openai_stub;
 pub mod parquet_out;
 pub mod plan;
 pub mod policy;
+pub mod pool;
 pub mod prompts;
 pub mod rebuild;
 pub mod record;

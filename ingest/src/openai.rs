@@ -28,6 +28,7 @@
 //! `MAGMA_CA_FILE`, for a private CA.
 
 use std::collections::BTreeMap;
+use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
 use magma_replay::rng::derive_seed;
@@ -40,6 +41,7 @@ use crate::coach::{Coach, Diagnosis, FailedStage, Proposal, Repair, StageStep};
 use crate::error::{Error, Result};
 use crate::health::Health;
 use crate::policy::{Policy, PolicyRequest, Sample};
+use crate::pool::{Outcome as PoolOutcome, Pool};
 use crate::prompts::Prompts;
 use crate::simuser::{Realized, SimUser, SimUserRequest};
 
@@ -75,15 +77,18 @@ pub const RETRIES_DEFAULT: u32 = 4;
 pub const RETRIES_MAX: u32 = 16;
 pub const BACKOFF_MS_DEFAULT: u64 = 500;
 pub const BACKOFF_MS_MAX: u64 = 30_000;
+/// The longest `Retry-After` honoured; a longer one waits this long.
+pub const RETRY_AFTER_S_MAX: u64 = 600;
 pub const TEMPERATURE_DEFAULT: f64 = 0.7;
 pub const MAX_TOKENS_DEFAULT: u32 = 512;
 /// Largest response body read; a longer one is a transport error.
 pub const RESPONSE_BYTES_MAX: u64 = 8 << 20;
 
-/// `openai:<base-url>#<model>`.
+/// `openai:<base-url>[,<base-url>...]#<model>`: one model served by one
+/// endpoint or a pool of them (`pool`).
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct Endpoint {
-    pub base_url: String,
+    pub base_urls: Vec<String>,
     pub model: String,
 }
 
@@ -94,41 +99,51 @@ impl Endpoint {
     }
 
     pub fn parse(spec: &str) -> Result<Endpoint> {
-        let usage = |m: &str| Error::Usage(format!("{spec:?}: {m} (expected openai:<base-url>#<model>)"));
+        let usage =
+            |m: &str| Error::Usage(format!("{spec:?}: {m} (expected openai:<base-url>[,<base-url>...]#<model>)"));
         let rest = spec.strip_prefix("openai:").ok_or_else(|| usage("not an openai: spec"))?;
-        let (url, model) = rest.rsplit_once('#').ok_or_else(|| usage("no #<model>"))?;
+        let (urls, model) = rest.rsplit_once('#').ok_or_else(|| usage("no #<model>"))?;
         if model.is_empty() {
             return Err(usage("empty model name"));
         }
-        let authority = match url.strip_prefix("http://").or_else(|| url.strip_prefix("https://")) {
-            Some(rest) => rest.split('/').next().unwrap_or(""),
-            None => return Err(usage("the base URL must start with http:// or https://")),
-        };
-        if authority.is_empty() {
-            return Err(usage("the base URL has no host"));
+        let mut base_urls: Vec<String> = Vec::new();
+        for url in urls.split(',') {
+            let authority = match url.strip_prefix("http://").or_else(|| url.strip_prefix("https://")) {
+                Some(rest) => rest.split('/').next().unwrap_or(""),
+                None => return Err(usage("each base URL must start with http:// or https://")),
+            };
+            if authority.is_empty() {
+                return Err(usage("a base URL has no host"));
+            }
+            // The spec is logged in every model call: a key in it would be
+            // too (and this error does not echo it).
+            if authority.contains('@') {
+                return Err(Error::Usage(format!(
+                    "a model spec holds credentials in its URL (user:key@host): put the API key in {} instead",
+                    API_KEY_ENV[0]
+                )));
+            }
+            let url = url.trim_end_matches('/').to_string();
+            if base_urls.contains(&url) {
+                return Err(usage(&format!("{url} is listed twice")));
+            }
+            base_urls.push(url);
         }
-        // The spec is logged in every model call: a key in it would be too
-        // (and this error does not echo it).
-        if authority.contains('@') {
-            return Err(Error::Usage(format!(
-                "a model spec holds credentials in its URL (user:key@host): put the API key in {} instead",
-                API_KEY_ENV[0]
-            )));
-        }
-        Ok(Endpoint { base_url: url.trim_end_matches('/').to_string(), model: model.to_string() })
+        Ok(Endpoint { base_urls, model: model.to_string() })
     }
 
     pub fn is_https(&self) -> bool {
-        self.base_url.starts_with("https://")
+        self.base_urls.iter().any(|u| u.starts_with("https://"))
     }
 
-    pub fn url(&self) -> String {
-        format!("{}/chat/completions", self.base_url)
+    /// The chat-completions URL of base URL `i`.
+    pub fn url(&self, i: usize) -> String {
+        format!("{}/chat/completions", self.base_urls[i])
     }
 
     /// The spec back, as logged in `model`.
     pub fn name(&self) -> String {
-        format!("openai:{}#{}", self.base_url, self.model)
+        format!("openai:{}#{}", self.base_urls.join(","), self.model)
     }
 }
 
@@ -148,6 +163,9 @@ pub struct Settings {
     pub failures_max: u32,
     /// `MAGMA_CA_FILE`: extra roots for https. Not in `run.json` either.
     pub ca_file: Option<std::path::PathBuf>,
+    /// Requests one endpoint holds at once (`pool::INFLIGHT_ENV`); shapes no
+    /// data, so not in `run.json`.
+    pub inflight_max: usize,
 }
 
 impl Default for Settings {
@@ -161,6 +179,7 @@ impl Default for Settings {
             tools: true,
             failures_max: crate::health::FAILURES_MAX_DEFAULT,
             ca_file: None,
+            inflight_max: crate::concurrent::CONCURRENCY_MAX,
         }
     }
 }
@@ -198,6 +217,17 @@ impl Settings {
             },
             failures_max: env_num(FAILURES_ENV)?.unwrap_or(d.failures_max),
             ca_file: std::env::var_os(CA_FILE_ENV).filter(|v| !v.is_empty()).map(Into::into),
+            inflight_max: match env_num::<usize>(crate::pool::INFLIGHT_ENV)? {
+                None => d.inflight_max,
+                Some(n) if (1..=crate::concurrent::CONCURRENCY_MAX).contains(&n) => n,
+                Some(_) => {
+                    return Err(Error::Usage(format!(
+                        "{} must be 1..={}",
+                        crate::pool::INFLIGHT_ENV,
+                        crate::concurrent::CONCURRENCY_MAX
+                    )));
+                }
+            },
         })
     }
 
@@ -214,11 +244,12 @@ impl Settings {
     }
 
     /// The wait before retry `attempt` (0-based): doubling from
-    /// `backoff_ms`, at least what a 429's `Retry-After` asks, bounded.
+    /// `backoff_ms` up to `BACKOFF_MS_MAX`, or what a 429's `Retry-After`
+    /// asks if that is longer (up to `RETRY_AFTER_S_MAX`).
     pub fn backoff(&self, attempt: u32, retry_after_s: Option<u64>) -> Duration {
-        let exp = self.backoff_ms.saturating_mul(1u64 << attempt.min(20));
-        let ms = exp.max(retry_after_s.unwrap_or(0).saturating_mul(1000)).min(BACKOFF_MS_MAX);
-        Duration::from_millis(ms)
+        let exp = self.backoff_ms.saturating_mul(1u64 << attempt.min(20)).min(BACKOFF_MS_MAX);
+        let asked = retry_after_s.unwrap_or(0).min(RETRY_AFTER_S_MAX).saturating_mul(1000);
+        Duration::from_millis(exp.max(asked))
     }
 }
 
@@ -252,6 +283,7 @@ pub struct Client {
     agent: ureq::Agent,
     key: Option<String>,
     health: Health,
+    pool: Pool,
 }
 
 /// The PEM certificates of `path`, for a one-line error naming `what`.
@@ -326,7 +358,13 @@ impl Client {
         let roots = if endpoint.is_https() { Some(root_certs(settings.ca_file.as_deref())?) } else { None };
         let agent = agent(&settings, roots);
         let health = Health::new(&endpoint.name(), settings.failures_max);
-        Ok(Client { endpoint, settings, agent, key, health })
+        let pool = Pool::new(endpoint.base_urls.clone(), settings.inflight_max);
+        Ok(Client { endpoint, settings, agent, key, health, pool })
+    }
+
+    /// The endpoints and their state.
+    pub fn pool(&self) -> &Pool {
+        &self.pool
     }
 
     /// Whether the endpoint is up (endpoint failures in a row).
@@ -337,12 +375,16 @@ impl Client {
     /// POSTs `body` to `/chat/completions` with retries; never fails: the
     /// outcome is in the exchange and the result. Once the endpoint is down
     /// nothing is sent and the result says so.
+    ///
+    /// Each attempt holds a campaign permit (`pool::scheduler`) and a lease
+    /// on the pool's least busy endpoint that is in. A call has `1 +
+    /// retries` attempts per endpoint of its pool, so one dead endpoint of
+    /// two costs no answer.
     pub fn chat(&self, body: Value) -> (Exchange, std::result::Result<Message, String>) {
-        let url = self.endpoint.url();
         if let Some(why) = self.health.down() {
             let e = format!("not sent: {why}");
             let ex = Exchange {
-                request: json!({ "url": url, "body": body, "attempts": [] }),
+                request: json!({ "url": self.endpoint.url(0), "body": body, "attempts": [] }),
                 response: String::new(),
                 parse_error: Some(e.clone()),
                 latency_ms: 0.0,
@@ -352,13 +394,30 @@ impl Client {
             return (ex, Err(e));
         }
         let text = serde_json::to_string(&body).expect("request serializes");
+        let sched = crate::pool::scheduler();
+        let traffic = &sched.traffic;
         let t0 = Instant::now();
         let mut attempts = Vec::new();
         let mut last_body = String::new();
+        let mut url = self.endpoint.url(0);
         let mut outcome: std::result::Result<String, String> = Err("no attempt".into());
         // Whether the last attempt failed at the endpoint (`health`).
         let mut endpoint_failed = false;
-        for attempt in 0..=self.settings.retries {
+        let mut avoid = None;
+        let max_attempts = (self.settings.retries as usize + 1) * self.pool.len();
+        for attempt in 0..max_attempts {
+            if attempt > 0 {
+                traffic.retries.fetch_add(1, Ordering::Relaxed);
+            }
+            let _permit = sched.permit();
+            let lease = {
+                traffic.waiting.fetch_add(1, Ordering::SeqCst);
+                let l = self.pool.acquire(avoid);
+                traffic.waiting.fetch_sub(1, Ordering::SeqCst);
+                l
+            };
+            let member = lease.index;
+            url = self.endpoint.url(member);
             let ta = Instant::now();
             let mut req = self.agent.post(&url).header("Content-Type", "application/json");
             if let Some(k) = &self.key {
@@ -383,7 +442,12 @@ impl Client {
                 }
             };
             let latency_ms = ta.elapsed().as_secs_f64() * 1000.0;
-            let mut a = json!({ "attempt": attempt, "status": status, "latency_ms": latency_ms });
+            let mut a = json!({
+                "attempt": attempt,
+                "endpoint": self.endpoint.base_urls[member],
+                "status": status,
+                "latency_ms": latency_ms,
+            });
             match &got {
                 Ok(b) => {
                     a["body"] = json!(b);
@@ -397,6 +461,21 @@ impl Client {
                 (Some(s), Ok(_)) => endpoint_failure(s),
                 (None, Ok(_)) => false,
             };
+            if endpoint_failed {
+                traffic.failures.fetch_add(1, Ordering::Relaxed);
+                if status == Some(429) {
+                    traffic.throttled.fetch_add(1, Ordering::Relaxed);
+                }
+                // One endpoint: the call's own doubling, as without a pool.
+                // Several: the endpoint's failures in a row, so a dead one
+                // is tried less and less often while the others serve.
+                let exponent = if self.pool.len() == 1 { attempt as u32 } else { self.pool.failures(member) };
+                lease.finish(PoolOutcome::Failed(self.settings.backoff(exponent, retry_after)));
+                avoid = Some(member);
+            } else {
+                traffic.answered.fetch_add(1, Ordering::Relaxed);
+                lease.finish(PoolOutcome::Answered);
+            }
             outcome = match (status, got) {
                 (Some(s), Ok(b)) if (200..300).contains(&s) => Ok(b),
                 (Some(s), Ok(b)) => Err(format!("http status {s}: {}", first_line(&b))),
@@ -405,9 +484,6 @@ impl Client {
             };
             if outcome.is_ok() || !retryable {
                 break;
-            }
-            if attempt < self.settings.retries {
-                std::thread::sleep(self.settings.backoff(attempt, retry_after));
             }
         }
         let latency_ms = t0.elapsed().as_secs_f64() * 1000.0;
@@ -986,7 +1062,12 @@ mod tests {
     #[test]
     fn endpoints_parse() {
         let e = Endpoint::parse("openai:http://127.0.0.1:8000/v1/#qwen3-4b").unwrap();
-        assert_eq!(e.url(), "http://127.0.0.1:8000/v1/chat/completions");
+        assert_eq!(e.url(0), "http://127.0.0.1:8000/v1/chat/completions");
+        let p = Endpoint::parse("openai:http://a:8000/v1,https://b/v1/#Qwen/Qwen3-4B").unwrap();
+        assert_eq!(p.base_urls, ["http://a:8000/v1", "https://b/v1"]);
+        assert_eq!((p.model.as_str(), p.name()), ("Qwen/Qwen3-4B", "openai:http://a:8000/v1,https://b/v1#Qwen/Qwen3-4B".into()));
+        assert!(Endpoint::parse("openai:http://a/v1,http://a/v1#m").unwrap_err().to_string().contains("listed twice"));
+        assert!(Endpoint::parse("openai:http://a/v1,#m").is_err());
         assert_eq!(e.name(), "openai:http://127.0.0.1:8000/v1#qwen3-4b");
         // A model name may itself hold '#'-free tags like ':'.
         assert_eq!(Endpoint::parse("openai:http://h:11434/v1#qwen3:4b").unwrap().model, "qwen3:4b");

@@ -131,7 +131,16 @@ impl Stub {
     /// Starts a stub whose `responder(index, body)` picks each reply;
     /// `index` counts requests in arrival order from 0.
     pub fn start(responder: impl Fn(usize, &Value) -> Reply + Send + Sync + 'static) -> Stub {
-        Stub::start_with(None, responder)
+        Stub::start_with(0, None, responder)
+    }
+
+    /// A stub on port `port` of loopback: a server restarted where it was.
+    pub fn start_on(port: u16, responder: impl Fn(usize, &Value) -> Reply + Send + Sync + 'static) -> Stub {
+        Stub::start_with(port, None, responder)
+    }
+
+    pub fn port(&self) -> u16 {
+        self.port
     }
 
     /// An https stub presenting `tls`'s certificate.
@@ -139,14 +148,15 @@ impl Stub {
         tls: Arc<rustls::ServerConfig>,
         responder: impl Fn(usize, &Value) -> Reply + Send + Sync + 'static,
     ) -> Stub {
-        Stub::start_with(Some(tls), responder)
+        Stub::start_with(0, Some(tls), responder)
     }
 
     fn start_with(
+        port: u16,
         tls: Option<Arc<rustls::ServerConfig>>,
         responder: impl Fn(usize, &Value) -> Reply + Send + Sync + 'static,
     ) -> Stub {
-        let listener = TcpListener::bind("127.0.0.1:0").expect("bind loopback");
+        let listener = TcpListener::bind(("127.0.0.1", port)).expect("bind loopback");
         let port = listener.local_addr().expect("addr").port();
         let stop = Arc::new(AtomicBool::new(false));
         let received = Arc::new(Mutex::new(Vec::new()));

@@ -873,3 +873,196 @@ fn https_with_a_private_ca_and_the_key_in_no_log() {
     let r = magma(&["replay", "verify", "--lake", l, "--run", "h"]);
     assert_eq!(r.code, 0, "{r:?}");
 }
+
+/// Polls `cond` every 5 ms for up to 10 s.
+fn wait_for(what: &str, cond: impl Fn() -> bool) {
+    let t0 = std::time::Instant::now();
+    while !cond() {
+        assert!(t0.elapsed() < Duration::from_secs(10), "timed out waiting for {what}");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}
+
+#[test]
+fn retry_after_holds_the_whole_endpoint_back() {
+    let stub = Stub::start(|i, _| if i == 0 { Reply::TooMany(1) } else { Reply::Text("ok".into()) });
+    let c = client(&stub, 2);
+    std::thread::scope(|s| {
+        let a = s.spawn(|| c.chat(json!({"messages": []})));
+        // Once the 429 has taken the endpoint out, a second call waits too.
+        wait_for("the 429", || c.pool().status()[0].1.is_some());
+        let (ex, r) = c.chat(json!({"messages": []}));
+        assert_eq!(r.unwrap().content, "ok");
+        assert_eq!(ex.request["attempts"].as_array().unwrap().len(), 1);
+        let (ex, r) = a.join().unwrap();
+        assert_eq!(r.unwrap().content, "ok");
+        let statuses: Vec<&Value> = ex.request["attempts"].as_array().unwrap().iter().map(|a| &a["status"]).collect();
+        assert_eq!(statuses, [&json!(429), &json!(200)]);
+    });
+    let r = stub.received();
+    assert_eq!(r.len(), 3);
+    // The backoff is 5 ms; Retry-After: 1 is what held both back.
+    for later in &r[1..] {
+        let gap = later.at - r[0].at;
+        assert!(gap >= Duration::from_millis(950), "sent {gap:?} after the 429");
+    }
+}
+
+/// A stub whose replies take `ms` and which counts the requests it holds at
+/// once: the stub and its peak.
+fn counting_stub(ms: u64) -> (Stub, std::sync::Arc<std::sync::atomic::AtomicUsize>) {
+    use std::sync::atomic::{AtomicUsize, Ordering::SeqCst};
+    let (now, peak) = (std::sync::Arc::new(AtomicUsize::new(0)), std::sync::Arc::new(AtomicUsize::new(0)));
+    let p = peak.clone();
+    let stub = Stub::start(move |_, _| {
+        p.fetch_max(now.fetch_add(1, SeqCst) + 1, SeqCst);
+        std::thread::sleep(Duration::from_millis(ms));
+        now.fetch_sub(1, SeqCst);
+        Reply::Text("ok".into())
+    });
+    (stub, peak)
+}
+
+#[test]
+fn the_inflight_cap_bounds_each_endpoint_and_the_pool_spreads_the_load() {
+    use std::sync::atomic::Ordering::SeqCst;
+    // `check(endpoints, cap, calls)`: each endpoint's peak of requests held
+    // at once is the cap, and the calls are shared evenly.
+    fn check(endpoints: usize, cap: usize, calls: usize) {
+        let stubs: Vec<_> = (0..endpoints).map(|_| counting_stub(60)).collect();
+        let urls: Vec<String> = stubs.iter().map(|(s, _)| s.base_url()).collect();
+        let ep = Endpoint::parse(&format!("openai:{}#m", urls.join(","))).unwrap();
+        let c = Client::with_key(ep, Settings { inflight_max: cap, ..settings(0) }, None).unwrap();
+        std::thread::scope(|s| {
+            let hs: Vec<_> = (0..calls).map(|_| s.spawn(|| c.chat(json!({"messages": []})))).collect();
+            for h in hs {
+                let (ex, r) = h.join().unwrap();
+                assert!(r.is_ok(), "{:?}", ex.request);
+                // The row names the endpoint that answered.
+                let answered = ex.request["attempts"][0]["endpoint"].as_str().unwrap();
+                assert_eq!(ex.request["url"], format!("{answered}/chat/completions"));
+            }
+        });
+        for (stub, peak) in &stubs {
+            assert_eq!(peak.load(SeqCst), cap, "{endpoints} endpoints, cap {cap}");
+            assert_eq!(stub.received().len(), calls / endpoints);
+        }
+    }
+    check(1, 2, 6);
+    check(2, 1, 4);
+    check(2, 3, 12);
+}
+
+#[test]
+fn a_progress_line_reports_requests_in_flight_while_tasks_run() {
+    let stub = Stub::start(|_, body| Reply::Delay(Duration::from_millis(120), Box::new(by_content(body))));
+    let lake = scratch("progress");
+    let l = lake.to_str().unwrap();
+    let spec = format!("openai:{}#stub-model", stub.base_url());
+    let args =
+        ["gen", "--lake", l, "--run", "p", "--collector", "rollout", "--tasks", "4", "--policy", &spec, "--concurrency", "2"];
+    let r = magma_env(&args, &[("MAGMA_PROGRESS_S", "0.4")]);
+    assert_eq!(r.code, 0, "{r:?}");
+    let lines: Vec<&str> = r.stderr.lines().filter(|l| l.contains("; requests: ")).collect();
+    assert!(lines.len() >= 2, "{}", r.stderr);
+    // `p: 1/4 tasks, 1.2s, ...; requests: 2 in flight of 256, 0 waiting, 8.1 answered/s, 0 retries, 0 failures (0 throttled)`
+    let busy = lines.iter().any(|l| {
+        let req = l.split("; requests: ").nth(1).unwrap();
+        let in_flight: usize = req.split(' ').next().unwrap().parse().unwrap();
+        let rate: f64 = req.split(", ").nth(2).unwrap().split(' ').next().unwrap().parse().unwrap();
+        in_flight > 0 && rate > 0.0 && req.ends_with("0 retries, 0 failures (0 throttled)")
+    });
+    assert!(busy, "{}", r.stderr);
+}
+
+/// The events with what depends on timing and on which endpoint answered
+/// (latencies, attempts, URLs) blanked and the spec `spec` named SPEC.
+fn answered_structure(events: &[Event], spec: &str) -> Vec<String> {
+    structure(events)
+        .into_iter()
+        .map(|mut v| {
+            if v["request"].get("attempts").is_some() {
+                v["request"]["attempts"] = json!(null);
+                v["request"]["url"] = json!(null);
+            }
+            v.to_string().replace(spec, "SPEC")
+        })
+        .collect()
+}
+
+fn same_events(got: &[String], want: &[String]) {
+    assert_eq!(got.len(), want.len());
+    if let Some(i) = (0..got.len()).find(|&i| got[i] != want[i]) {
+        panic!("event {i} differs:\n{}\n{}", &got[i][..got[i].len().min(600)], &want[i][..want[i].len().min(600)]);
+    }
+}
+
+#[test]
+fn a_pool_survives_one_endpoint_killed_mid_campaign_and_uses_it_again_once_restarted() {
+    let args = |l: &str, spec: &str| -> Vec<String> {
+        let a = ["gen", "--lake", l, "--run", "k", "--collector", "rollout", "--tasks", "32", "--concurrency", "4"];
+        let mut a: Vec<String> = a.iter().map(|s| s.to_string()).collect();
+        a.extend(["--policy".to_string(), spec.to_string()]);
+        a
+    };
+    let run = |a: &[String]| magma(&a.iter().map(String::as_str).collect::<Vec<_>>());
+    // The reference: one endpoint that never fails.
+    let reference = Stub::start(|_, body| by_content(body));
+    let r0 = scratch("pool-ref");
+    let r = run(&args(r0.to_str().unwrap(), &format!("openai:{}#stub-model", reference.base_url())));
+    assert_eq!(r.code, 0, "{r:?}");
+    let calls = run_events(&r0, "k").iter().filter(|e| matches!(e, Event::ModelCall(_))).count();
+    assert!(calls >= 60, "{calls} calls");
+    // Two endpoints; B is killed after its 10th request and restarted on
+    // its port once A has answered 20 more.
+    let a = Stub::start(|_, body| by_content(body));
+    let b = Stub::start(|_, body| by_content(body));
+    let (b_url, b_port) = (b.base_url(), b.port());
+    let restarted = std::sync::Arc::new(std::sync::Mutex::new(None::<Stub>));
+    let lake = scratch("pool");
+    let l = lake.to_str().unwrap();
+    let spec = format!("openai:{},{}#stub-model", a.base_url(), b_url);
+    let r = {
+        let restarted = restarted.clone();
+        let a = &a;
+        std::thread::scope(|s| {
+            s.spawn(|| {
+                wait_for("B's 10th request", || b.received().len() >= 10);
+                drop(b);
+                let at_kill = a.received().len();
+                wait_for("20 more answers from A", || a.received().len() >= at_kill + 20);
+                *restarted.lock().unwrap() = Some(Stub::start_on(b_port, |_, body| by_content(body)));
+            });
+            run(&args(l, &spec))
+        })
+    };
+    assert_eq!(r.code, 0, "{r:?}");
+    let events = run_events(&lake, "k");
+    let policy = policy_calls(&events);
+    // Nothing lost: every call answered, none twice, and the lake is the
+    // one-endpoint run's but for who answered and when.
+    assert_eq!(policy.len(), calls);
+    assert!(policy.iter().all(|c| c.parse_error.is_none()), "every call answered");
+    let reference_spec = format!("openai:{}#stub-model", reference.base_url());
+    same_events(&answered_structure(&events, &spec), &answered_structure(&run_events(&r0, "k"), &reference_spec));
+    let mut by_endpoint = BTreeMap::new();
+    let mut refused = 0;
+    for c in &policy {
+        assert_eq!(c.model, spec);
+        let attempts = c.request["attempts"].as_array().unwrap();
+        let last = attempts.last().unwrap();
+        assert_eq!(last["status"], 200);
+        assert_eq!(c.request["url"], format!("{}/chat/completions", last["endpoint"].as_str().unwrap()));
+        *by_endpoint.entry(last["endpoint"].as_str().unwrap().to_string()).or_insert(0) += 1;
+        for f in &attempts[..attempts.len() - 1] {
+            assert_eq!(f["endpoint"], b_url.as_str(), "only B failed: {f}");
+            refused += 1;
+        }
+    }
+    assert!(refused >= 1, "some request met B dead");
+    let back = restarted.lock().unwrap().as_ref().map_or(0, |s| s.received().len());
+    assert!(back >= 1, "B was used again once restarted ({by_endpoint:?})");
+    assert_eq!(by_endpoint.len(), 2, "{by_endpoint:?}");
+    let r = magma(&["replay", "verify", "--lake", l, "--run", "k"]);
+    assert_eq!(r.code, 0, "{r:?}");
+}

@@ -98,7 +98,8 @@ enum Command {
         #[arg(long, default_value_t = 0)]
         seed: u64,
         /// noisy-oracle:small, noisy-oracle:large, noisy-oracle:PATH (a profile file, as
-        /// `magma calibrate` writes) or openai:<base-url>#<model>.
+        /// `magma calibrate` writes) or openai:<base-url>#<model> (comma-separated base URLs: a pool of
+        /// endpoints serving the model; so for --coach and --simuser).
         #[arg(long, default_value = "noisy-oracle:small")]
         policy: String,
         /// Worker threads; never changes the lake's bytes.
@@ -121,7 +122,8 @@ enum Command {
         /// SimUser: template (built in) or openai:<base-url>#<model>.
         #[arg(long, default_value = "template")]
         simuser: String,
-        /// Tasks (so model requests) in flight at once; never changes the lake's structure.
+        /// Model requests in flight across the campaign (tasks are started to keep them so); never
+        /// changes the lake's structure.
         #[arg(long, default_value_t = 1)]
         concurrency: usize,
         /// Consecutive tasks per batch: the unit of commit and of --resume, and one Parquet file per
@@ -549,7 +551,7 @@ fn run(cli: Cli) -> Result<()> {
             let bar = Progress::new(&run, tty);
             let progress = |done: u32, total: u32| bar.tick(done, total);
             let t0 = Instant::now();
-            let r = run_collection(&lake, &cfg, jobs, resume, &progress)?;
+            let r = bar.on_a_clock(|| run_collection(&lake, &cfg, jobs, resume, &progress))?;
             bar.finish();
             let coached =
                 if r.interventions > 0 { format!(", {} coach interventions", r.interventions) } else { String::new() };
@@ -979,6 +981,8 @@ struct Progress {
     /// (when last drawn, tasks done at the first tick: the rate counts this
     /// invocation's tasks, not those a resumed run had committed)
     state: std::sync::Mutex<(Option<Instant>, Option<u32>)>,
+    /// The last (done, total) reported, for the clock's ticks.
+    last: std::sync::Mutex<Option<(u32, u32)>>,
     /// The served-model counters at the last line, for answers per second.
     /// (when, answers then, the rate then): redrawn bars keep the rate of
     /// the last second or more.
@@ -987,6 +991,7 @@ struct Progress {
 
 const PROGRESS_REDRAW_MS: u128 = 100;
 const PROGRESS_LINE_S: u64 = 30;
+const PROGRESS_TICK_MS: u64 = 250;
 const PROGRESS_BAR_WIDTH: usize = 24;
 
 impl Progress {
@@ -1003,6 +1008,7 @@ impl Progress {
             t0,
             line_s,
             state: std::sync::Mutex::new((None, None)),
+            last: std::sync::Mutex::new(None),
             traffic: std::sync::Mutex::new((t0, 0, 0.0)),
         }
     }
@@ -1028,7 +1034,31 @@ impl Progress {
         )
     }
 
+    /// Runs `f` with the progress also ticked every `PROGRESS_TICK_MS`, so
+    /// a campaign whose tasks are long still reports.
+    fn on_a_clock<R>(&self, f: impl FnOnce() -> R) -> R {
+        let running = (std::sync::Mutex::new(true), std::sync::Condvar::new());
+        std::thread::scope(|s| {
+            s.spawn(|| {
+                let tick = std::time::Duration::from_millis(PROGRESS_TICK_MS);
+                let mut on = running.0.lock().unwrap_or_else(|e| e.into_inner());
+                while *on {
+                    on = running.1.wait_timeout(on, tick).unwrap_or_else(|e| e.into_inner()).0;
+                    let last = *self.last.lock().unwrap_or_else(|e| e.into_inner());
+                    if let (true, Some((done, total))) = (*on, last) {
+                        self.tick(done, total);
+                    }
+                }
+            });
+            let r = f();
+            *running.0.lock().unwrap_or_else(|e| e.into_inner()) = false;
+            running.1.notify_all();
+            r
+        })
+    }
+
     fn tick(&self, done: u32, total: u32) {
+        *self.last.lock().unwrap_or_else(|e| e.into_inner()) = Some((done, total));
         let mut st = self.state.lock().unwrap_or_else(|e| e.into_inner());
         let first = *st.1.get_or_insert(done);
         let now = Instant::now();

@@ -1,64 +1,119 @@
 //! Campaign throughput against a served model: a loopback stub that answers
-//! every chat-completions request after a fixed delay, a rollout campaign
-//! at several `--concurrency` values, and the campaign's wall time against
-//! the ideal `calls * delay / concurrency`. A ratio near 1 means the
-//! collector keeps `concurrency` requests in flight; above 1 is overhead
-//! (simulation, logging, commits, and batches whose last tasks run alone).
+//! every chat-completions request after a fixed delay, a campaign at several
+//! `--concurrency` values, and the campaign's wall time against the ideal
+//! `calls * delay / concurrency`. A ratio near 1 means the collector keeps
+//! `concurrency` requests in flight; above 1 is overhead (simulation,
+//! logging, commits, and the campaign's tail, where fewer tasks remain than
+//! requests could be in flight). `in_flight`: the mean requests in flight
+//! (sampled every 5 ms). `target`: whether the ratio is at most
+//! 1.10, at the levels where calls >= 20 x concurrency (`-` elsewhere).
 //!
 //! `cargo bench -p magma-ingest --bench openai_throughput` (or, without a
 //! release build, `cargo test -p magma-ingest --bench openai_throughput`).
-//! `MAGMA_BENCH_DELAY_MS` and `MAGMA_BENCH_TASKS` change the defaults.
+//! Environment: `MAGMA_BENCH_DELAYS_MS` (default `50`; a comma list),
+//! `MAGMA_BENCH_LEVELS` (default `1,2,4,8,16`), `MAGMA_BENCH_TASKS` (a
+//! round-robin plan of this many tasks, default 32) or `MAGMA_BENCH_PLAN`
+//! (a plan file, e.g. `data/plans/paper-180.toml`), `MAGMA_BENCH_COLLECTOR`
+//! (default `rollout`; `magma-gen` uses the oracle coach, which sends
+//! nothing) and `MAGMA_BENCH_BRANCHING` (default 1).
 
 use std::time::{Duration, Instant};
 
 use magma_ingest::Lake;
-use magma_ingest::generate::{GenConfig, run_collection};
+use magma_ingest::generate::{GenConfig, default_coach, run_collection};
 use magma_ingest::openai_stub::{Reply, Stub};
 use magma_ingest::plan::Plan;
 use serde_json::json;
 
-fn env_or(name: &str, default: u64) -> u64 {
-    std::env::var(name).ok().and_then(|v| v.parse().ok()).unwrap_or(default)
+fn env_or(name: &str, default: &str) -> String {
+    std::env::var(name).ok().filter(|v| !v.trim().is_empty()).unwrap_or_else(|| default.to_string())
+}
+
+fn list(name: &str, default: &str) -> Vec<u64> {
+    env_or(name, default).split(',').map(|v| v.trim().parse().expect("a number")).collect()
 }
 
 fn main() {
-    let delay_ms = env_or("MAGMA_BENCH_DELAY_MS", 50);
-    let tasks = env_or("MAGMA_BENCH_TASKS", 32) as u32;
-    let delay = Duration::from_millis(delay_ms);
+    let delays = list("MAGMA_BENCH_DELAYS_MS", "50");
+    let levels = list("MAGMA_BENCH_LEVELS", "1,2,4,8,16");
+    let collector = env_or("MAGMA_BENCH_COLLECTOR", "rollout");
+    let branching: u32 = env_or("MAGMA_BENCH_BRANCHING", "1").parse().expect("a number");
+    let plan = match std::env::var("MAGMA_BENCH_PLAN") {
+        Ok(p) => {
+            // cargo runs benches from the package's directory.
+            let path = std::path::Path::new(&p);
+            let path = if path.exists() { path.to_path_buf() } else { std::path::Path::new("..").join(path) };
+            let text = std::fs::read_to_string(&path).expect("the plan file");
+            Plan::parse(&p, &text).expect("a plan")
+        }
+        Err(_) => Plan::round_robin(env_or("MAGMA_BENCH_TASKS", "32").parse().expect("a number")),
+    };
+    let delay_ms = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
     // The first tool with no arguments: a deterministic, quickly failing
     // turn, so every concurrency level makes the same calls.
+    let d = delay_ms.clone();
     let stub = Stub::start(move |_, body| {
         let name = body["tools"][0]["function"]["name"].as_str().unwrap_or("x").to_string();
+        let delay = Duration::from_millis(d.load(std::sync::atomic::Ordering::SeqCst));
         Reply::Delay(delay, Box::new(Reply::ToolCall { content: String::new(), name, arguments: json!({}) }))
     });
     let spec = format!("openai:{}#bench", stub.base_url());
     let root = std::env::temp_dir().join(format!("magma-bench-openai-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&root);
     let lake = Lake::create_or_open(&root).expect("lake");
-    println!("{tasks} tasks, reply delay {delay_ms} ms");
-    println!("{:>11} {:>6} {:>9} {:>9} {:>6}", "concurrency", "calls", "wall_s", "ideal_s", "ratio");
+    println!("{} ({} tasks), {collector}, B = {branching}", plan.name, plan.len());
+    println!(
+        "{:>8} {:>11} {:>6} {:>9} {:>9} {:>6} {:>7} {:>9}",
+        "delay_ms", "concurrency", "calls", "wall_s", "ideal_s", "ratio", "target", "in_flight"
+    );
     let mut seen = 0;
-    for concurrency in [1usize, 2, 4, 8, 16] {
-        let cfg = GenConfig {
-            run: format!("c{concurrency}"),
-            collector: "rollout".into(),
-            plan: Plan::round_robin(tasks),
-            seed: 1,
-            policy: spec.clone(),
-            injection: true,
-            branching: 1,
-            coach: "none".into(),
-            simuser: "template".into(),
-            concurrency,
-            batch_tasks: magma_ingest::generate::BATCH_TASKS,
-        };
-        let t0 = Instant::now();
-        run_collection(&lake, &cfg, 1, false, &|_, _| {}).expect("campaign");
-        let wall = t0.elapsed().as_secs_f64();
-        let calls = stub.received().len() - seen;
-        seen += calls;
-        let ideal = calls as f64 * delay.as_secs_f64() / concurrency as f64;
-        println!("{concurrency:>11} {calls:>6} {wall:>9.3} {ideal:>9.3} {:>6.2}", wall / ideal);
+    for &delay in &delays {
+        delay_ms.store(delay, std::sync::atomic::Ordering::SeqCst);
+        for &concurrency in &levels {
+            let cfg = GenConfig {
+                run: format!("d{delay}-c{concurrency}"),
+                collector: collector.clone(),
+                plan: plan.clone(),
+                seed: 1,
+                policy: spec.clone(),
+                injection: true,
+                branching,
+                coach: default_coach(&collector).into(),
+                simuser: "template".into(),
+                concurrency: concurrency as usize,
+                batch_tasks: magma_ingest::generate::BATCH_TASKS,
+            };
+            let t0 = Instant::now();
+            // The requests in flight, sampled every 5 ms: how full the budget was.
+            let running = std::sync::atomic::AtomicBool::new(true);
+            let (wall, busy) = std::thread::scope(|s| {
+                let sampler = s.spawn(|| {
+                    let (mut sum, mut n) = (0usize, 0usize);
+                    while running.load(std::sync::atomic::Ordering::SeqCst) {
+                        sum += magma_ingest::pool::scheduler().snapshot().in_flight;
+                        n += 1;
+                        std::thread::sleep(Duration::from_millis(5));
+                    }
+                    sum as f64 / n.max(1) as f64
+                });
+                run_collection(&lake, &cfg, 1, false, &|_, _| {}).expect("campaign");
+                let wall = t0.elapsed().as_secs_f64();
+                running.store(false, std::sync::atomic::Ordering::SeqCst);
+                (wall, sampler.join().expect("sampler"))
+            });
+            let calls = stub.received().len() - seen;
+            seen += calls;
+            let ideal = calls as f64 * delay as f64 / 1000.0 / concurrency as f64;
+            let target = match (calls as u64 >= 20 * concurrency, wall / ideal <= 1.10) {
+                (false, _) => "-",
+                (true, true) => "met",
+                (true, false) => "missed",
+            };
+            println!(
+                "{delay:>8} {concurrency:>11} {calls:>6} {wall:>9.3} {ideal:>9.3} {:>6.2} {target:>7} {busy:>9.1}",
+                wall / ideal
+            );
+        }
     }
     let _ = std::fs::remove_dir_all(&root);
 }

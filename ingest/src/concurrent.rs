@@ -3,39 +3,61 @@
 //! batch writer then receives every task's events in task order. Ids and
 //! `log_time` are assigned per task by its `Recorder`, so neither depends on
 //! which request came back first. A `Gate` bounds the tasks in flight across
-//! all batches.
+//! all batches: `--concurrency` of them, and more (up to its ceiling) while
+//! the campaign's request budget (`pool::scheduler`) has room, so tasks that
+//! are between requests do not leave the servers idle.
 
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Condvar, Mutex};
+use std::time::Duration;
 
 /// Bound on `--concurrency`.
 pub const CONCURRENCY_MAX: usize = 256;
 
-/// A counting semaphore.
+/// How often a task held back by `Gate::elastic` looks for room again
+/// (room appears when a request returns, which the gate is not told of).
+const ROOM_POLL: Duration = Duration::from_millis(2);
+
+/// A counting semaphore: `permits` holders at once, or up to `ceiling`
+/// while `room()` says more work would be sent at once.
 pub struct Gate {
-    free: Mutex<usize>,
+    permits: usize,
+    ceiling: usize,
+    room: fn() -> bool,
+    held: Mutex<usize>,
     freed: Condvar,
 }
 
 impl Gate {
     pub fn new(permits: usize) -> Gate {
+        Gate::elastic(permits, permits, || false)
+    }
+
+    pub fn elastic(permits: usize, ceiling: usize, room: fn() -> bool) -> Gate {
         assert!(permits > 0, "a gate needs a permit");
-        Gate { free: Mutex::new(permits), freed: Condvar::new() }
+        Gate { permits, ceiling: ceiling.max(permits), room, held: Mutex::new(0), freed: Condvar::new() }
     }
 
     /// Runs `f` holding one permit.
     pub fn with<R>(&self, f: impl FnOnce() -> R) -> R {
         {
-            let mut free = self.free.lock().expect("gate lock");
-            while *free == 0 {
-                free = self.freed.wait(free).expect("gate lock");
+            let mut held = self.held.lock().expect("gate lock");
+            loop {
+                if *held < self.permits || (*held < self.ceiling && (self.room)()) {
+                    break;
+                }
+                held = if *held < self.ceiling {
+                    self.freed.wait_timeout(held, ROOM_POLL).expect("gate lock").0
+                } else {
+                    self.freed.wait(held).expect("gate lock")
+                };
             }
-            *free -= 1;
+            *held += 1;
         }
         struct Release<'a>(&'a Gate);
         impl Drop for Release<'_> {
             fn drop(&mut self) {
-                *self.0.free.lock().expect("gate lock") += 1;
+                *self.0.held.lock().expect("gate lock") -= 1;
                 self.0.freed.notify_one();
             }
         }
@@ -87,5 +109,23 @@ mod tests {
         });
         assert_eq!(out, (0..8).map(|i| i * 10).collect::<Vec<_>>());
         assert_eq!(peak.load(Ordering::SeqCst), 2);
+    }
+
+    #[test]
+    fn an_elastic_gate_goes_past_its_permits_only_while_there_is_room() {
+        // `check(room, peak)`: 2 permits, a ceiling of 5, 8 holders.
+        fn check(room: fn() -> bool, want: usize) {
+            let gate = Gate::elastic(2, 5, room);
+            let (inflight, peak) = (AtomicUsize::new(0), AtomicUsize::new(0));
+            let items: Vec<u64> = (0..8).collect();
+            map_ordered(&items, 8, &gate, |_| {
+                peak.fetch_max(inflight.fetch_add(1, Ordering::SeqCst) + 1, Ordering::SeqCst);
+                std::thread::sleep(Duration::from_millis(30));
+                inflight.fetch_sub(1, Ordering::SeqCst);
+            });
+            assert_eq!(peak.load(Ordering::SeqCst), want);
+        }
+        check(|| false, 2);
+        check(|| true, 5);
     }
 }

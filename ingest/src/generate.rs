@@ -43,8 +43,9 @@ pub const BATCH_TASKS: usize = 8;
 /// Bound on `--batch-tasks`: a batch's rows are buffered in memory until it
 /// commits.
 pub const BATCH_TASKS_MAX: usize = 4096;
-/// How often the progress callback runs without a task ending.
-pub const PROGRESS_TICK: std::time::Duration = std::time::Duration::from_secs(1);
+/// Tasks in flight per request of the budget, at most: tasks between two
+/// requests are started in their place.
+pub const TASKS_PER_REQUEST: usize = 2;
 /// Bound on `--jobs`.
 pub const JOBS_MAX: usize = 256;
 /// The collectors this build has.
@@ -73,7 +74,8 @@ pub struct GenConfig {
     pub coach: String,
     /// `template` (the built-in SimUser) or `openai:<base-url>#<model>`.
     pub simuser: String,
-    /// Tasks in flight at once (`--concurrency`); never changes the lake's
+    /// Model requests in flight across the campaign (`--concurrency`), with
+    /// as many tasks started as keep them so; never changes the lake's
     /// structure, so `run.json` does not record it.
     pub concurrency: usize,
     /// Consecutive tasks per batch (`--batch-tasks`): the unit of commit, of
@@ -233,7 +235,7 @@ fn batch_name(b: usize) -> String {
 }
 
 /// Runs (or, with `resume`, finishes) a collection. `progress(done, total)`
-/// is called as tasks finish and every `PROGRESS_TICK`.
+/// is called as tasks finish.
 pub fn run_collection(
     lake: &Lake,
     cfg: &GenConfig,
@@ -302,13 +304,22 @@ pub fn run_collection(
     report.batches_resumed = batch_count - (0..batch_count).filter(is_pending).count();
     let done = AtomicU32::new((report.batches_resumed * cfg.batch_tasks).min(total as usize) as u32);
     progress(done.load(Ordering::Relaxed), total);
-    // `--concurrency` tasks in flight: enough batch workers, each running up
-    // to a batch's tasks on their own threads; the gate bounds the total.
-    let per_batch = cfg.concurrency.min(cfg.batch_tasks);
+    // `--concurrency` requests in flight across the campaign (every served
+    // call takes a permit of the scheduler), and tasks started as needed to
+    // keep them so: `--concurrency` tasks, and with a served model up to
+    // `TASKS_PER_REQUEST` times more while the budget has room (a task
+    // between two requests, simulating, sends nothing).
+    crate::pool::scheduler().set_limit(cfg.concurrency);
+    let served = [&cfg.policy, &cfg.coach, &cfg.simuser].iter().any(|s| crate::openai::Endpoint::is_spec(s));
+    // At 1, one task at a time: the server sees the calls in the log's order.
+    let ceiling = if served && cfg.concurrency > 1 { cfg.concurrency * TASKS_PER_REQUEST } else { cfg.concurrency };
+    let gate = Gate::elastic(jobs.max(cfg.concurrency), jobs.max(ceiling), || crate::pool::scheduler().has_room());
+    // Enough batch workers, each running up to a batch's tasks on their own
+    // threads; the gate bounds the total.
+    let per_batch = ceiling.min(cfg.batch_tasks);
     // Twice the batches the gate can keep busy, so the next batch's tasks
     // take the permits a batch's stragglers free.
-    let workers = if cfg.concurrency > 1 { jobs.max(2 * cfg.concurrency.div_ceil(cfg.batch_tasks)) } else { jobs };
-    let gate = Gate::new(jobs.max(cfg.concurrency));
+    let workers = if ceiling > 1 { jobs.max(2 * ceiling.div_ceil(cfg.batch_tasks)) } else { jobs };
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(workers)
         .build()
@@ -332,7 +343,7 @@ pub fn run_collection(
         }
         Ok(())
     };
-    let run_batches = || -> Result<(u64, u64)> { pool.install(|| {
+    let outcome: Result<(u64, u64)> = pool.install(|| {
         (0..batch_count)
             .into_par_iter()
             .filter(is_pending)
@@ -381,24 +392,6 @@ pub fn run_collection(
                 Ok((n, iv))
             })
             .try_reduce(|| (0, 0), |a, b| Ok((a.0 + b.0, a.1 + b.1)))
-    })};
-    // The progress callback also runs on a clock, so a campaign whose tasks
-    // are long still reports (requests in flight, answers per second).
-    let ticking = (Mutex::new(true), std::sync::Condvar::new());
-    let outcome: Result<(u64, u64)> = std::thread::scope(|s| {
-        s.spawn(|| {
-            let mut on = ticking.0.lock().unwrap_or_else(|e| e.into_inner());
-            while *on {
-                on = ticking.1.wait_timeout(on, PROGRESS_TICK).unwrap_or_else(|e| e.into_inner()).0;
-                if *on {
-                    progress(done.load(Ordering::Relaxed), total);
-                }
-            }
-        });
-        let r = run_batches();
-        *ticking.0.lock().unwrap_or_else(|e| e.into_inner()) = false;
-        ticking.1.notify_all();
-        r
     });
     if let Err(why) = watch.check() {
         let kept = lake.commits(&cfg.run).map_or(0, |c| c.iter().filter(|c| c.batch.starts_with("batch-")).count());

@@ -1065,7 +1065,10 @@ mod tests {
         assert_eq!(e.url(0), "http://127.0.0.1:8000/v1/chat/completions");
         let p = Endpoint::parse("openai:http://a:8000/v1,https://b/v1/#Qwen/Qwen3-4B").unwrap();
         assert_eq!(p.base_urls, ["http://a:8000/v1", "https://b/v1"]);
-        assert_eq!((p.model.as_str(), p.name()), ("Qwen/Qwen3-4B", "openai:http://a:8000/v1,https://b/v1#Qwen/Qwen3-4B".into()));
+        assert_eq!(
+            (p.model.as_str(), p.name()),
+            ("Qwen/Qwen3-4B", "openai:http://a:8000/v1,https://b/v1#Qwen/Qwen3-4B".into())
+        );
         assert!(Endpoint::parse("openai:http://a/v1,http://a/v1#m").unwrap_err().to_string().contains("listed twice"));
         assert!(Endpoint::parse("openai:http://a/v1,#m").is_err());
         assert_eq!(e.name(), "openai:http://127.0.0.1:8000/v1#qwen3-4b");

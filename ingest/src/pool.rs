@@ -235,9 +235,8 @@ impl Pool {
                 let m: &Member = &ms[*i];
                 m.in_flight < self.cap && m.out_until.is_none_or(|t| t <= now)
             };
-            let pick = (0..ms.len())
-                .filter(free)
-                .min_by_key(|&i| (Some(i) == avoid && ms.len() > 1, ms[i].in_flight, i));
+            let pick =
+                (0..ms.len()).filter(free).min_by_key(|&i| (Some(i) == avoid && ms.len() > 1, ms[i].in_flight, i));
             if let Some(i) = pick {
                 ms[i].in_flight += 1;
                 return Lease { pool: self, index: i, done: false };
@@ -245,7 +244,9 @@ impl Pool {
             // Wake when a lease returns or the first endpoint comes back.
             let back = ms.iter().filter(|m| m.in_flight < self.cap).filter_map(|m| m.out_until).min();
             ms = match back {
-                Some(t) => self.changed.wait_timeout(ms, t.saturating_duration_since(now)).unwrap_or_else(|e| e.into_inner()).0,
+                Some(t) => {
+                    self.changed.wait_timeout(ms, t.saturating_duration_since(now)).unwrap_or_else(|e| e.into_inner()).0
+                }
                 None => self.changed.wait(ms).unwrap_or_else(|e| e.into_inner()),
             };
         }
@@ -292,10 +293,9 @@ mod tests {
                     held.push(Some(l));
                 }
                 "r" => held[n.parse::<usize>().unwrap()].take().unwrap().finish(Outcome::Answered),
-                "f" => held[n.parse::<usize>().unwrap()]
-                    .take()
-                    .unwrap()
-                    .finish(Outcome::Failed(Duration::from_secs(3600))),
+                "f" => {
+                    held[n.parse::<usize>().unwrap()].take().unwrap().finish(Outcome::Failed(Duration::from_secs(3600)))
+                }
                 _ => panic!("{step}"),
             }
         }

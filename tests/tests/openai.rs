@@ -311,46 +311,61 @@ fn structure(events: &[Event]) -> Vec<Value> {
 
 #[test]
 fn concurrency_changes_neither_ids_nor_order() {
-    // Deterministic policy: byte-identical lakes.
-    let (a, b) = (scratch("conc-a"), scratch("conc-b"));
-    for (lake, c) in [(&a, "1"), (&b, "5")] {
-        let l = lake.to_str().unwrap();
-        let r = magma(&[
-            "gen",
-            "--lake",
-            l,
-            "--run",
-            "c",
-            "--collector",
-            "magma-gen",
-            "--tasks",
-            "12",
-            "--branching",
-            "2",
-            "--seed",
-            "3",
-            "--concurrency",
-            c,
-        ]);
-        assert_eq!(r.code, 0, "{r:?}");
+    // Deterministic policy: byte-identical lakes at any --concurrency.
+    let lakes: Vec<_> = ["1", "5", "64"]
+        .iter()
+        .map(|c| {
+            let lake = scratch(&format!("conc-{c}"));
+            let l = lake.to_str().unwrap();
+            let r = magma(&[
+                "gen",
+                "--lake",
+                l,
+                "--run",
+                "c",
+                "--collector",
+                "magma-gen",
+                "--tasks",
+                "12",
+                "--branching",
+                "2",
+                "--seed",
+                "3",
+                "--concurrency",
+                c,
+            ]);
+            assert_eq!(r.code, 0, "{r:?}");
+            lake
+        })
+        .collect();
+    for lake in &lakes[1..] {
+        assert_eq!(digests(&lakes[0]), digests(lake));
     }
-    assert_eq!(digests(&a), digests(&b));
     // A served policy answering by request content, with replies slower
-    // for some requests so they arrive out of order: same structure.
-    let stub = Stub::start(|_, body| {
-        let turns = body["messages"].as_array().map_or(0, Vec::len) as u64;
-        let (name, arguments) = first_tool_call(body);
-        let reply = if turns.is_multiple_of(3) {
-            Reply::Text("Done.".into())
-        } else {
-            Reply::ToolCall { content: String::new(), name, arguments }
-        };
-        Reply::Delay(Duration::from_millis(5 * (turns % 4)), Box::new(reply))
-    });
-    let spec = format!("openai:{}#stub-model", stub.base_url());
-    let (c, d) = (scratch("conc-c"), scratch("conc-d"));
-    for (lake, n) in [(&c, "1"), (&d, "6")] {
+    // for some requests so they arrive out of order: the same structure at
+    // any --concurrency, with one endpoint or a pool of two, and never more
+    // requests at once than --concurrency (the B = 2 samples of a state
+    // included).
+    use std::sync::atomic::{AtomicUsize, Ordering::SeqCst};
+    let (now, peak) = (std::sync::Arc::new(AtomicUsize::new(0)), std::sync::Arc::new(AtomicUsize::new(0)));
+    let responder = {
+        let (now, peak) = (now.clone(), peak.clone());
+        move |_: usize, body: &Value| {
+            peak.fetch_max(now.fetch_add(1, SeqCst) + 1, SeqCst);
+            let turns = body["messages"].as_array().map_or(0, Vec::len) as u64;
+            std::thread::sleep(Duration::from_millis(5 * (turns % 4)));
+            now.fetch_sub(1, SeqCst);
+            by_content(body)
+        }
+    };
+    let (a, b) = (Stub::start(responder.clone()), Stub::start(responder));
+    let one = format!("openai:{}#stub-model", a.base_url());
+    let pool = format!("openai:{},{}#stub-model", a.base_url(), b.base_url());
+    let mut runs = Vec::new();
+    for (n, spec) in [("1", &one), ("6", &one), ("32", &one), ("16", &pool)] {
+        let lake = scratch(&format!("conc-served-{n}"));
         let l = lake.to_str().unwrap();
+        peak.store(0, SeqCst);
         let r = magma(&[
             "gen",
             "--lake",
@@ -358,17 +373,28 @@ fn concurrency_changes_neither_ids_nor_order() {
             "--run",
             "s",
             "--collector",
-            "rollout",
+            "magma-gen",
+            "--branching",
+            "2",
             "--tasks",
-            "10",
+            "8",
             "--policy",
-            &spec,
+            spec,
             "--concurrency",
             n,
         ]);
         assert_eq!(r.code, 0, "{r:?}");
+        let n: usize = n.parse().unwrap();
+        let p = peak.load(SeqCst);
+        assert!(p <= n, "{p} requests at once at --concurrency {n}");
+        if n > 1 {
+            assert!(p > 1, "--concurrency {n} sent one request at a time");
+        }
+        runs.push(answered_structure(&run_events(&lake, "s"), spec));
     }
-    assert_eq!(structure(&run_events(&c, "s")), structure(&run_events(&d, "s")));
+    for r in &runs[1..] {
+        same_events(r, &runs[0]);
+    }
 }
 
 #[test]
@@ -959,18 +985,35 @@ fn a_progress_line_reports_requests_in_flight_while_tasks_run() {
     let lake = scratch("progress");
     let l = lake.to_str().unwrap();
     let spec = format!("openai:{}#stub-model", stub.base_url());
-    let args =
-        ["gen", "--lake", l, "--run", "p", "--collector", "rollout", "--tasks", "4", "--policy", &spec, "--concurrency", "2"];
-    let r = magma_env(&args, &[("MAGMA_PROGRESS_S", "0.4")]);
+    let args = [
+        "gen",
+        "--lake",
+        l,
+        "--run",
+        "p",
+        "--collector",
+        "rollout",
+        "--tasks",
+        "8",
+        "--policy",
+        &spec,
+        "--concurrency",
+        "2",
+    ];
+    let r = magma_env(&args, &[("MAGMA_PROGRESS_S", "0.3")]);
     assert_eq!(r.code, 0, "{r:?}");
     let lines: Vec<&str> = r.stderr.lines().filter(|l| l.contains("; requests: ")).collect();
     assert!(lines.len() >= 2, "{}", r.stderr);
-    // `p: 1/4 tasks, 1.2s, ...; requests: 2 in flight of 256, 0 waiting, 8.1 answered/s, 0 retries, 0 failures (0 throttled)`
+    // `p: 1/8 tasks, 0.6s, ...; requests: 2 in flight of 2, 1 waiting, 12.2 answered/s, 0 retries, 0 failures (0 throttled)`
     let busy = lines.iter().any(|l| {
         let req = l.split("; requests: ").nth(1).unwrap();
         let in_flight: usize = req.split(' ').next().unwrap().parse().unwrap();
         let rate: f64 = req.split(", ").nth(2).unwrap().split(' ').next().unwrap().parse().unwrap();
-        in_flight > 0 && rate > 0.0 && req.ends_with("0 retries, 0 failures (0 throttled)")
+        in_flight > 0
+            && in_flight <= 2
+            && req.contains(" in flight of 2, ")
+            && rate > 0.0
+            && req.ends_with("0 retries, 0 failures (0 throttled)")
     });
     assert!(busy, "{}", r.stderr);
 }

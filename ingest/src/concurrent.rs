@@ -7,6 +7,7 @@
 //! the campaign's request budget (`pool::scheduler`) has room, so tasks that
 //! are between requests do not leave the servers idle.
 
+use std::collections::BTreeSet;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Condvar, Mutex};
 use std::time::Duration;
@@ -19,13 +20,23 @@ pub const CONCURRENCY_MAX: usize = 256;
 const ROOM_POLL: Duration = Duration::from_millis(2);
 
 /// A counting semaphore: `permits` holders at once, or up to `ceiling`
-/// while `room()` says more work would be sent at once.
+/// while `room()` says more work would be sent at once. Waiters are let in
+/// in arrival order (a condition variable wakes them in any order, and a
+/// task left waiting long lengthens the campaign's tail).
 pub struct Gate {
     permits: usize,
     ceiling: usize,
     room: fn() -> bool,
-    held: Mutex<usize>,
+    state: Mutex<GateState>,
     freed: Condvar,
+}
+
+#[derive(Default)]
+struct GateState {
+    held: usize,
+    /// Waiters' arrival numbers.
+    queue: BTreeSet<u64>,
+    arrivals: u64,
 }
 
 impl Gate {
@@ -35,30 +46,43 @@ impl Gate {
 
     pub fn elastic(permits: usize, ceiling: usize, room: fn() -> bool) -> Gate {
         assert!(permits > 0, "a gate needs a permit");
-        Gate { permits, ceiling: ceiling.max(permits), room, held: Mutex::new(0), freed: Condvar::new() }
+        Gate {
+            permits,
+            ceiling: ceiling.max(permits),
+            room,
+            state: Mutex::new(GateState::default()),
+            freed: Condvar::new(),
+        }
     }
 
     /// Runs `f` holding one permit.
     pub fn with<R>(&self, f: impl FnOnce() -> R) -> R {
         {
-            let mut held = self.held.lock().expect("gate lock");
+            let mut st = self.state.lock().expect("gate lock");
+            let me = st.arrivals;
+            st.arrivals += 1;
+            st.queue.insert(me);
             loop {
-                if *held < self.permits || (*held < self.ceiling && (self.room)()) {
+                let first = st.queue.first() == Some(&me);
+                if first && (st.held < self.permits || (st.held < self.ceiling && (self.room)())) {
                     break;
                 }
-                held = if *held < self.ceiling {
-                    self.freed.wait_timeout(held, ROOM_POLL).expect("gate lock").0
+                st = if st.held < self.ceiling {
+                    self.freed.wait_timeout(st, ROOM_POLL).expect("gate lock").0
                 } else {
-                    self.freed.wait(held).expect("gate lock")
+                    self.freed.wait(st).expect("gate lock")
                 };
             }
-            *held += 1;
+            st.queue.remove(&me);
+            st.held += 1;
         }
+        // The next waiter may be let in too.
+        self.freed.notify_all();
         struct Release<'a>(&'a Gate);
         impl Drop for Release<'_> {
             fn drop(&mut self) {
-                *self.0.held.lock().expect("gate lock") -= 1;
-                self.0.freed.notify_one();
+                self.0.state.lock().expect("gate lock").held -= 1;
+                self.0.freed.notify_all();
             }
         }
         let _release = Release(self);
@@ -127,5 +151,28 @@ mod tests {
         }
         check(|| false, 2);
         check(|| true, 5);
+    }
+
+    #[test]
+    fn waiters_are_let_in_in_arrival_order() {
+        // One permit, held until four waiters queue one after the other.
+        let gate = Gate::new(1);
+        let order = Mutex::new(Vec::new());
+        let queued = |n: usize| gate.state.lock().unwrap().queue.len() >= n;
+        let wait_until = |c: &dyn Fn() -> bool| {
+            while !c() {
+                std::thread::sleep(Duration::from_millis(1));
+            }
+        };
+        std::thread::scope(|s| {
+            s.spawn(|| gate.with(|| wait_until(&|| queued(4))));
+            wait_until(&|| gate.state.lock().unwrap().held == 1);
+            for (n, i) in [3u64, 9, 1, 7].into_iter().enumerate() {
+                let (gate, order) = (&gate, &order);
+                s.spawn(move || gate.with(|| order.lock().unwrap().push(i)));
+                wait_until(&|| queued(n + 1));
+            }
+        });
+        assert_eq!(order.into_inner().unwrap(), [3, 9, 1, 7]);
     }
 }

@@ -86,7 +86,9 @@ impl Drop for Permit<'_> {
     fn drop(&mut self) {
         lock(&self.0.state).1 -= 1;
         self.0.traffic.in_flight.fetch_sub(1, Ordering::SeqCst);
-        self.0.freed.notify_all();
+        // One permit freed, one waiter let in: waking every waiter cost a
+        // tenth of a campaign's CPU at 64 in flight.
+        self.0.freed.notify_one();
     }
 }
 

@@ -15,7 +15,10 @@
 //! round-robin plan of this many tasks, default 32) or `MAGMA_BENCH_PLAN`
 //! (a plan file, e.g. `data/plans/paper-180.toml`), `MAGMA_BENCH_COLLECTOR`
 //! (default `rollout`; `magma-gen` uses the oracle coach, which sends
-//! nothing) and `MAGMA_BENCH_BRANCHING` (default 1).
+//! nothing), `MAGMA_BENCH_BRANCHING` (default 1), `MAGMA_BENCH_SERVERS`
+//! (stubs in the pool, default 1) and `MAGMA_BENCH_BATCHING` (K: a reply
+//! takes delay * (1 + held / K), a continuous-batching server's shape;
+//! default 0, a fixed delay). `ideal` assumes the fixed delay.
 
 use std::time::{Duration, Instant};
 
@@ -48,23 +51,44 @@ fn main() {
         }
         Err(_) => Plan::round_robin(env_or("MAGMA_BENCH_TASKS", "32").parse().expect("a number")),
     };
+    let servers: usize = env_or("MAGMA_BENCH_SERVERS", "1").parse().expect("a number");
+    let batching: u64 = env_or("MAGMA_BENCH_BATCHING", "0").parse().expect("a number");
     let delay_ms = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
     // The first tool with no arguments: a deterministic, quickly failing
-    // turn, so every concurrency level makes the same calls.
-    let d = delay_ms.clone();
-    let stub = Stub::start(move |_, body| {
-        let name = body["tools"][0]["function"]["name"].as_str().unwrap_or("x").to_string();
-        let delay = Duration::from_millis(d.load(std::sync::atomic::Ordering::SeqCst));
-        Reply::Delay(delay, Box::new(Reply::ToolCall { content: String::new(), name, arguments: json!({}) }))
-    });
-    let spec = format!("openai:{}#bench", stub.base_url());
+    // turn, so every concurrency level makes the same calls. With
+    // `batching` K, a reply takes delay * (1 + held / K), `held` the other
+    // requests the server holds: continuous batching's shape.
+    let stubs: Vec<Stub> = (0..servers)
+        .map(|_| {
+            let d = delay_ms.clone();
+            let held = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
+            Stub::start(move |_, body| {
+                use std::sync::atomic::Ordering::SeqCst;
+                let others = held.fetch_add(1, SeqCst);
+                let base = d.load(SeqCst) as f64;
+                let ms = if batching > 0 { base * (1.0 + others as f64 / batching as f64) } else { base };
+                std::thread::sleep(Duration::from_secs_f64(ms / 1000.0));
+                held.fetch_sub(1, SeqCst);
+                let name = body["tools"][0]["function"]["name"].as_str().unwrap_or("x").to_string();
+                Reply::ToolCall { content: String::new(), name, arguments: json!({}) }
+            })
+        })
+        .collect();
+    let urls: Vec<String> = stubs.iter().map(Stub::base_url).collect();
+    let spec = format!("openai:{}#bench", urls.join(","));
+    let received = || stubs.iter().map(|s| s.received().len()).sum::<usize>();
     let root = std::env::temp_dir().join(format!("magma-bench-openai-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&root);
     let lake = Lake::create_or_open(&root).expect("lake");
-    println!("{} ({} tasks), {collector}, B = {branching}", plan.name, plan.len());
     println!(
-        "{:>8} {:>11} {:>6} {:>9} {:>9} {:>6} {:>7} {:>9}",
-        "delay_ms", "concurrency", "calls", "wall_s", "ideal_s", "ratio", "target", "in_flight"
+        "{} ({} tasks), {collector}, B = {branching}, {servers} server(s){}",
+        plan.name,
+        plan.len(),
+        if batching > 0 { format!(", batching: latency x (1 + held / {batching})") } else { String::new() }
+    );
+    println!(
+        "{:>8} {:>11} {:>6} {:>9} {:>9} {:>6} {:>7} {:>9} {:>8}",
+        "delay_ms", "concurrency", "calls", "wall_s", "ideal_s", "ratio", "target", "in_flight", "calls/s"
     );
     let mut seen = 0;
     for &delay in &delays {
@@ -101,7 +125,7 @@ fn main() {
                 running.store(false, std::sync::atomic::Ordering::SeqCst);
                 (wall, sampler.join().expect("sampler"))
             });
-            let calls = stub.received().len() - seen;
+            let calls = received() - seen;
             seen += calls;
             let ideal = calls as f64 * delay as f64 / 1000.0 / concurrency as f64;
             let target = match (calls as u64 >= 20 * concurrency, wall / ideal <= 1.10) {
@@ -110,8 +134,9 @@ fn main() {
                 (true, false) => "missed",
             };
             println!(
-                "{delay:>8} {concurrency:>11} {calls:>6} {wall:>9.3} {ideal:>9.3} {:>6.2} {target:>7} {busy:>9.1}",
-                wall / ideal
+                "{delay:>8} {concurrency:>11} {calls:>6} {wall:>9.3} {ideal:>9.3} {:>6.2} {target:>7} {busy:>9.1} {:>8.1}",
+                wall / ideal,
+                calls as f64 / wall
             );
         }
     }

@@ -158,7 +158,8 @@ mod tests {
         // One permit, held until four waiters queue one after the other.
         let gate = Gate::new(1);
         let order = Mutex::new(Vec::new());
-        let queued = |n: usize| gate.state.lock().unwrap().queue.len() >= n;
+        // Arrivals only grow (the queue drains once the permit is back).
+        let queued = |n: u64| gate.state.lock().unwrap().arrivals >= n + 1;
         let wait_until = |c: &dyn Fn() -> bool| {
             while !c() {
                 std::thread::sleep(Duration::from_millis(1));
@@ -170,7 +171,7 @@ mod tests {
             for (n, i) in [3u64, 9, 1, 7].into_iter().enumerate() {
                 let (gate, order) = (&gate, &order);
                 s.spawn(move || gate.with(|| order.lock().unwrap().push(i)));
-                wait_until(&|| queued(n + 1));
+                wait_until(&|| queued(n as u64 + 1));
             }
         });
         assert_eq!(order.into_inner().unwrap(), [3, 9, 1, 7]);

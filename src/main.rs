@@ -99,7 +99,8 @@ enum Command {
         #[arg(long, default_value_t = 0)]
         seed: u64,
         /// noisy-oracle:small, noisy-oracle:large, noisy-oracle:PATH (a profile file, as
-        /// `magma calibrate` writes) or openai:<base-url>#<model>.
+        /// `magma calibrate` writes) or openai:<base-url>#<model> (comma-separated base URLs: a pool of
+        /// endpoints serving the model; so for --coach and --simuser).
         #[arg(long, default_value = "noisy-oracle:small")]
         policy: String,
         /// Worker threads; never changes the lake's bytes.
@@ -130,7 +131,8 @@ enum Command {
         /// SimUser: template (built in) or openai:<base-url>#<model>.
         #[arg(long, default_value = "template")]
         simuser: String,
-        /// Tasks (so model requests) in flight at once; never changes the lake's structure.
+        /// Model requests in flight across the campaign (tasks are started to keep them so); never
+        /// changes the lake's structure.
         #[arg(long, default_value_t = 1)]
         concurrency: usize,
         /// Consecutive tasks per batch: the unit of commit and of --resume, and one Parquet file per
@@ -665,7 +667,7 @@ fn run(cli: Cli) -> Result<()> {
             let bar = Progress::new(&run, tty);
             let progress = |done: u32, total: u32| bar.tick(done, total);
             let t0 = Instant::now();
-            let r = run_collection(&lake, &cfg, jobs, resume, &progress)?;
+            let r = bar.on_a_clock(|| run_collection(&lake, &cfg, jobs, resume, &progress))?;
             bar.finish();
             let coached =
                 if r.interventions > 0 { format!(", {} coach interventions", r.interventions) } else { String::new() };
@@ -1098,28 +1100,96 @@ struct Progress {
     run: String,
     tty: bool,
     t0: Instant,
+    /// Seconds between plain lines (`PROGRESS_LINE_S`, or `MAGMA_PROGRESS_S`).
+    line_s: f64,
     /// (when last drawn, tasks done at the first tick: the rate counts this
     /// invocation's tasks, not those a resumed run had committed)
     state: std::sync::Mutex<(Option<Instant>, Option<u32>)>,
+    /// The last (done, total) reported, for the clock's ticks.
+    last: std::sync::Mutex<Option<(u32, u32)>>,
+    /// The served-model counters at the last line, for answers per second.
+    /// (when, answers then, the rate then): redrawn bars keep the rate of
+    /// the last second or more.
+    traffic: std::sync::Mutex<(Instant, u64, f64)>,
 }
 
 const PROGRESS_REDRAW_MS: u128 = 100;
 const PROGRESS_LINE_S: u64 = 30;
+const PROGRESS_TICK_MS: u64 = 250;
 const PROGRESS_BAR_WIDTH: usize = 24;
 
 impl Progress {
     fn new(run: &str, tty: bool) -> Progress {
-        Progress { run: run.to_string(), tty, t0: Instant::now(), state: std::sync::Mutex::new((None, None)) }
+        let line_s = std::env::var("MAGMA_PROGRESS_S")
+            .ok()
+            .and_then(|v| v.trim().parse::<f64>().ok())
+            .filter(|s| *s > 0.0)
+            .unwrap_or(PROGRESS_LINE_S as f64);
+        let t0 = Instant::now();
+        Progress {
+            run: run.to_string(),
+            tty,
+            t0,
+            line_s,
+            state: std::sync::Mutex::new((None, None)),
+            last: std::sync::Mutex::new(None),
+            traffic: std::sync::Mutex::new((t0, 0, 0.0)),
+        }
+    }
+
+    /// `; requests: ...` once a served model has been called: in flight (of
+    /// the `--concurrency` budget), waiting, answers per second since the
+    /// last line, retries, endpoint failures (429s among them).
+    fn requests(&self) -> String {
+        let t = magma_ingest::pool::scheduler().snapshot();
+        if t.answered + t.failures == 0 && t.in_flight == 0 {
+            return String::new();
+        }
+        let mut last = self.traffic.lock().unwrap_or_else(|e| e.into_inner());
+        let now = Instant::now();
+        let window = now.duration_since(last.0).as_secs_f64();
+        if window >= self.line_s.min(1.0) {
+            *last = (now, t.answered, (t.answered - last.1.min(t.answered)) as f64 / window);
+        }
+        let rate = last.2;
+        format!(
+            "; requests: {} in flight of {}, {} waiting, {rate:.1} answered/s, {} retries, {} failures ({} throttled)",
+            t.in_flight, t.limit, t.waiting, t.retries, t.failures, t.throttled
+        )
+    }
+
+    /// Runs `f` with the progress also ticked every `PROGRESS_TICK_MS`, so
+    /// a campaign whose tasks are long still reports.
+    fn on_a_clock<R>(&self, f: impl FnOnce() -> R) -> R {
+        let running = (std::sync::Mutex::new(true), std::sync::Condvar::new());
+        std::thread::scope(|s| {
+            s.spawn(|| {
+                let tick = std::time::Duration::from_millis(PROGRESS_TICK_MS);
+                let mut on = running.0.lock().unwrap_or_else(|e| e.into_inner());
+                while *on {
+                    on = running.1.wait_timeout(on, tick).unwrap_or_else(|e| e.into_inner()).0;
+                    let last = *self.last.lock().unwrap_or_else(|e| e.into_inner());
+                    if let (true, Some((done, total))) = (*on, last) {
+                        self.tick(done, total);
+                    }
+                }
+            });
+            let r = f();
+            *running.0.lock().unwrap_or_else(|e| e.into_inner()) = false;
+            running.1.notify_all();
+            r
+        })
     }
 
     fn tick(&self, done: u32, total: u32) {
+        *self.last.lock().unwrap_or_else(|e| e.into_inner()) = Some((done, total));
         let mut st = self.state.lock().unwrap_or_else(|e| e.into_inner());
         let first = *st.1.get_or_insert(done);
         let now = Instant::now();
         let due = match (self.tty, st.0) {
             (true, None) => true,
             (true, Some(t)) => now.duration_since(t).as_millis() >= PROGRESS_REDRAW_MS || done == total,
-            (false, last) => now.duration_since(last.unwrap_or(self.t0)).as_secs() >= PROGRESS_LINE_S,
+            (false, last) => now.duration_since(last.unwrap_or(self.t0)).as_secs_f64() >= self.line_s,
         };
         if !due {
             return;
@@ -1136,9 +1206,11 @@ impl Progress {
             let filled =
                 if total == 0 { PROGRESS_BAR_WIDTH } else { done as usize * PROGRESS_BAR_WIDTH / total as usize };
             let bar: String = (0..PROGRESS_BAR_WIDTH).map(|i| if i < filled { '#' } else { '-' }).collect();
-            err!("\r{} [{bar}] {done}/{total} tasks, {}, {rate:.2} tasks/s{eta}\x1b[K", self.run, hms(secs));
+            let req = self.requests();
+            err!("\r{} [{bar}] {done}/{total} tasks, {}, {rate:.2} tasks/s{eta}{req}\x1b[K", self.run, hms(secs));
         } else {
-            errln!("{}: {done}/{total} tasks, {}, {rate:.2} tasks/s{eta}", self.run, hms(secs));
+            let req = self.requests();
+            errln!("{}: {done}/{total} tasks, {}, {rate:.2} tasks/s{eta}{req}", self.run, hms(secs));
         }
     }
 

@@ -43,6 +43,9 @@ pub const BATCH_TASKS: usize = 8;
 /// Bound on `--batch-tasks`: a batch's rows are buffered in memory until it
 /// commits.
 pub const BATCH_TASKS_MAX: usize = 4096;
+/// Tasks in flight per request of the budget, at most: tasks between two
+/// requests are started in their place.
+pub const TASKS_PER_REQUEST: usize = 2;
 /// Bound on `--jobs`.
 pub const JOBS_MAX: usize = 256;
 /// The collectors this build has.
@@ -71,7 +74,8 @@ pub struct GenConfig {
     pub coach: String,
     /// `template` (the built-in SimUser) or `openai:<base-url>#<model>`.
     pub simuser: String,
-    /// Tasks in flight at once (`--concurrency`); never changes the lake's
+    /// Model requests in flight across the campaign (`--concurrency`), with
+    /// as many tasks started as keep them so; never changes the lake's
     /// structure, so `run.json` does not record it.
     pub concurrency: usize,
     /// Consecutive tasks per batch (`--batch-tasks`): the unit of commit, of
@@ -322,13 +326,22 @@ pub fn run_collection(
     report.batches_resumed = batch_count - (0..batch_count).filter(is_pending).count();
     let done = AtomicU32::new((report.batches_resumed * cfg.batch_tasks).min(total as usize) as u32);
     progress(done.load(Ordering::Relaxed), total);
-    // `--concurrency` tasks in flight: enough batch workers, each running up
-    // to a batch's tasks on their own threads; the gate bounds the total.
-    let per_batch = cfg.concurrency.min(cfg.batch_tasks);
+    // `--concurrency` requests in flight across the campaign (every served
+    // call takes a permit of the scheduler), and tasks started as needed to
+    // keep them so: `--concurrency` tasks, and with a served model up to
+    // `TASKS_PER_REQUEST` times more while the budget has room (a task
+    // between two requests, simulating, sends nothing).
+    crate::pool::scheduler().set_limit(cfg.concurrency);
+    let served = [&cfg.policy, &cfg.coach, &cfg.simuser].iter().any(|s| crate::openai::Endpoint::is_spec(s));
+    // At 1, one task at a time: the server sees the calls in the log's order.
+    let ceiling = if served && cfg.concurrency > 1 { cfg.concurrency * TASKS_PER_REQUEST } else { cfg.concurrency };
+    let gate = Gate::elastic(jobs.max(cfg.concurrency), jobs.max(ceiling), || crate::pool::scheduler().has_room());
+    // Enough batch workers, each running up to a batch's tasks on their own
+    // threads; the gate bounds the total.
+    let per_batch = ceiling.min(cfg.batch_tasks);
     // Twice the batches the gate can keep busy, so the next batch's tasks
     // take the permits a batch's stragglers free.
-    let workers = if cfg.concurrency > 1 { jobs.max(2 * cfg.concurrency.div_ceil(cfg.batch_tasks)) } else { jobs };
-    let gate = Gate::new(jobs.max(cfg.concurrency));
+    let workers = if ceiling > 1 { jobs.max(2 * ceiling.div_ceil(cfg.batch_tasks)) } else { jobs };
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(workers)
         .build()

@@ -19,9 +19,16 @@
 //! campaign stops. Every
 //! call's `Exchange` (the request body, every attempt, the final raw body,
 //! wall-clock latency, token counts) goes into its model-call event. The API
-//! key goes into the `Authorization` header only, never into an exchange.
+//! key goes into the `Authorization` header only, never into an exchange,
+//! and a URL with credentials in it is refused.
+//!
+//! Transport: `http://` or `https://` (rustls with the ring provider). https
+//! trusts the system's CA bundle (`SSL_CERT_FILE` or `SYSTEM_CA_FILES`; the
+//! compiled-in webpki roots where there is none) plus the certificates of
+//! `MAGMA_CA_FILE`, for a private CA.
 
 use std::collections::BTreeMap;
+use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
 use magma_replay::rng::derive_seed;
@@ -34,6 +41,7 @@ use crate::coach::{Coach, Diagnosis, FailedStage, Proposal, Repair, StageStep};
 use crate::error::{Error, Result};
 use crate::health::Health;
 use crate::policy::{Policy, PolicyRequest, Sample};
+use crate::pool::{Outcome as PoolOutcome, Pool};
 use crate::prompts::Prompts;
 use crate::simuser::{Realized, SimUser, SimUserRequest};
 
@@ -51,6 +59,14 @@ pub const MAX_TOKENS_ENV: &str = "MAGMA_OPENAI_MAX_TOKENS";
 /// after every retry, 401/403/404) after which the campaign stops; `0`: no
 /// bound, every failure is data.
 pub const FAILURES_ENV: &str = "MAGMA_OPENAI_FAILURES_MAX";
+/// A PEM file of root certificates https trusts besides the default ones
+/// (a private CA in front of a self-hosted server).
+pub const CA_FILE_ENV: &str = "MAGMA_CA_FILE";
+/// The system's CA bundle, first found: `SSL_CERT_FILE`, then these (Debian
+/// and Ubuntu, Fedora and RHEL, Alpine and macOS). With none, https trusts
+/// the webpki roots (Mozilla's list, compiled in).
+pub const SYSTEM_CA_FILES: &[&str] =
+    &["/etc/ssl/certs/ca-certificates.crt", "/etc/pki/tls/certs/ca-bundle.crt", "/etc/ssl/cert.pem"];
 /// `0`: send no `tools` and render the history as plain text (tool calls as
 /// `<tool_call>` text, tool feedback as user turns), for servers without
 /// tool calling; the system prompt lists the tools either way.
@@ -61,15 +77,18 @@ pub const RETRIES_DEFAULT: u32 = 4;
 pub const RETRIES_MAX: u32 = 16;
 pub const BACKOFF_MS_DEFAULT: u64 = 500;
 pub const BACKOFF_MS_MAX: u64 = 30_000;
+/// The longest `Retry-After` honoured; a longer one waits this long.
+pub const RETRY_AFTER_S_MAX: u64 = 600;
 pub const TEMPERATURE_DEFAULT: f64 = 0.7;
 pub const MAX_TOKENS_DEFAULT: u32 = 512;
 /// Largest response body read; a longer one is a transport error.
 pub const RESPONSE_BYTES_MAX: u64 = 8 << 20;
 
-/// `openai:<base-url>#<model>`.
+/// `openai:<base-url>[,<base-url>...]#<model>`: one model served by one
+/// endpoint or a pool of them (`pool`).
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct Endpoint {
-    pub base_url: String,
+    pub base_urls: Vec<String>,
     pub model: String,
 }
 
@@ -80,30 +99,51 @@ impl Endpoint {
     }
 
     pub fn parse(spec: &str) -> Result<Endpoint> {
-        let usage = |m: &str| Error::Usage(format!("{spec:?}: {m} (expected openai:<base-url>#<model>)"));
+        let usage =
+            |m: &str| Error::Usage(format!("{spec:?}: {m} (expected openai:<base-url>[,<base-url>...]#<model>)"));
         let rest = spec.strip_prefix("openai:").ok_or_else(|| usage("not an openai: spec"))?;
-        let (url, model) = rest.rsplit_once('#').ok_or_else(|| usage("no #<model>"))?;
+        let (urls, model) = rest.rsplit_once('#').ok_or_else(|| usage("no #<model>"))?;
         if model.is_empty() {
             return Err(usage("empty model name"));
         }
-        if url.starts_with("https://") {
-            return Err(usage(
-                "this build speaks plain http only (no TLS); serve the model on loopback or a private network",
-            ));
+        let mut base_urls: Vec<String> = Vec::new();
+        for url in urls.split(',') {
+            let authority = match url.strip_prefix("http://").or_else(|| url.strip_prefix("https://")) {
+                Some(rest) => rest.split('/').next().unwrap_or(""),
+                None => return Err(usage("each base URL must start with http:// or https://")),
+            };
+            if authority.is_empty() {
+                return Err(usage("a base URL has no host"));
+            }
+            // The spec is logged in every model call: a key in it would be
+            // too (and this error does not echo it).
+            if authority.contains('@') {
+                return Err(Error::Usage(format!(
+                    "a model spec holds credentials in its URL (user:key@host): put the API key in {} instead",
+                    API_KEY_ENV[0]
+                )));
+            }
+            let url = url.trim_end_matches('/').to_string();
+            if base_urls.contains(&url) {
+                return Err(usage(&format!("{url} is listed twice")));
+            }
+            base_urls.push(url);
         }
-        if !url.starts_with("http://") || url.len() <= "http://".len() {
-            return Err(usage("the base URL must start with http://"));
-        }
-        Ok(Endpoint { base_url: url.trim_end_matches('/').to_string(), model: model.to_string() })
+        Ok(Endpoint { base_urls, model: model.to_string() })
     }
 
-    pub fn url(&self) -> String {
-        format!("{}/chat/completions", self.base_url)
+    pub fn is_https(&self) -> bool {
+        self.base_urls.iter().any(|u| u.starts_with("https://"))
+    }
+
+    /// The chat-completions URL of base URL `i`.
+    pub fn url(&self, i: usize) -> String {
+        format!("{}/chat/completions", self.base_urls[i])
     }
 
     /// The spec back, as logged in `model`.
     pub fn name(&self) -> String {
-        format!("openai:{}#{}", self.base_url, self.model)
+        format!("openai:{}#{}", self.base_urls.join(","), self.model)
     }
 }
 
@@ -121,6 +161,11 @@ pub struct Settings {
     /// Not in `run.json`: it shapes no committed data, so a run may be
     /// resumed with another bound.
     pub failures_max: u32,
+    /// `MAGMA_CA_FILE`: extra roots for https. Not in `run.json` either.
+    pub ca_file: Option<std::path::PathBuf>,
+    /// Requests one endpoint holds at once (`pool::INFLIGHT_ENV`); shapes no
+    /// data, so not in `run.json`.
+    pub inflight_max: usize,
 }
 
 impl Default for Settings {
@@ -133,6 +178,8 @@ impl Default for Settings {
             max_tokens: MAX_TOKENS_DEFAULT,
             tools: true,
             failures_max: crate::health::FAILURES_MAX_DEFAULT,
+            ca_file: None,
+            inflight_max: crate::concurrent::CONCURRENCY_MAX,
         }
     }
 }
@@ -169,6 +216,18 @@ impl Settings {
                 Ok(v) => return Err(Error::Usage(format!("{TOOLS_ENV}={v:?}: expected 0 or 1"))),
             },
             failures_max: env_num(FAILURES_ENV)?.unwrap_or(d.failures_max),
+            ca_file: std::env::var_os(CA_FILE_ENV).filter(|v| !v.is_empty()).map(Into::into),
+            inflight_max: match env_num::<usize>(crate::pool::INFLIGHT_ENV)? {
+                None => d.inflight_max,
+                Some(n) if (1..=crate::concurrent::CONCURRENCY_MAX).contains(&n) => n,
+                Some(_) => {
+                    return Err(Error::Usage(format!(
+                        "{} must be 1..={}",
+                        crate::pool::INFLIGHT_ENV,
+                        crate::concurrent::CONCURRENCY_MAX
+                    )));
+                }
+            },
         })
     }
 
@@ -185,11 +244,12 @@ impl Settings {
     }
 
     /// The wait before retry `attempt` (0-based): doubling from
-    /// `backoff_ms`, at least what a 429's `Retry-After` asks, bounded.
+    /// `backoff_ms` up to `BACKOFF_MS_MAX`, or what a 429's `Retry-After`
+    /// asks if that is longer (up to `RETRY_AFTER_S_MAX`).
     pub fn backoff(&self, attempt: u32, retry_after_s: Option<u64>) -> Duration {
-        let exp = self.backoff_ms.saturating_mul(1u64 << attempt.min(20));
-        let ms = exp.max(retry_after_s.unwrap_or(0).saturating_mul(1000)).min(BACKOFF_MS_MAX);
-        Duration::from_millis(ms)
+        let exp = self.backoff_ms.saturating_mul(1u64 << attempt.min(20)).min(BACKOFF_MS_MAX);
+        let asked = retry_after_s.unwrap_or(0).min(RETRY_AFTER_S_MAX).saturating_mul(1000);
+        Duration::from_millis(exp.max(asked))
     }
 }
 
@@ -223,23 +283,88 @@ pub struct Client {
     agent: ureq::Agent,
     key: Option<String>,
     health: Health,
+    pool: Pool,
+}
+
+/// The PEM certificates of `path`, for a one-line error naming `what`.
+fn pem_certs(path: &std::path::Path, what: &str) -> Result<Vec<ureq::tls::Certificate<'static>>> {
+    let bad = |m: String| Error::Usage(format!("{what} {}: {m}", path.display()));
+    let bytes = std::fs::read(path).map_err(|e| bad(e.to_string()))?;
+    let mut certs = Vec::new();
+    for item in ureq::tls::parse_pem(&bytes) {
+        match item.map_err(|e| bad(format!("not PEM: {e}")))? {
+            ureq::tls::PemItem::Certificate(c) => certs.push(c),
+            _ => {}
+        }
+    }
+    if certs.is_empty() {
+        return Err(bad("no certificate in it".into()));
+    }
+    Ok(certs)
+}
+
+/// The roots https trusts: the system's bundle (`SSL_CERT_FILE` or the
+/// first of `SYSTEM_CA_FILES`), else the webpki roots; plus `ca_file`'s.
+pub fn root_certs(ca_file: Option<&std::path::Path>) -> Result<Vec<ureq::tls::Certificate<'static>>> {
+    let system = std::env::var_os("SSL_CERT_FILE")
+        .filter(|v| !v.is_empty())
+        .map(std::path::PathBuf::from)
+        .or_else(|| SYSTEM_CA_FILES.iter().map(std::path::PathBuf::from).find(|p| p.is_file()));
+    let mut certs = match system {
+        Some(p) => pem_certs(&p, "the system CA bundle")?,
+        None => webpki_root_certs::TLS_SERVER_ROOT_CERTS
+            .iter()
+            .map(|c| ureq::tls::Certificate::from_der(c.as_ref()).to_owned())
+            .collect(),
+    };
+    if let Some(p) = ca_file {
+        certs.extend(pem_certs(p, CA_FILE_ENV)?);
+    }
+    Ok(certs)
+}
+
+/// An agent for `settings`: ring as rustls's provider, `roots` trusted.
+fn agent(settings: &Settings, roots: Option<Vec<ureq::tls::Certificate<'static>>>) -> ureq::Agent {
+    let mut config = ureq::Agent::config_builder()
+        .timeout_global(Some(settings.timeout))
+        .http_status_as_error(false)
+        // Keep a connection per request in flight (the default keeps 3).
+        .max_idle_connections_per_host(crate::concurrent::CONCURRENCY_MAX)
+        .max_idle_connections(4 * crate::concurrent::CONCURRENCY_MAX);
+    if let Some(roots) = roots {
+        // Deprecated for its lack of post-quantum key exchange; aws-lc-rs
+        // has it but needs cmake, which this machine lacks.
+        #[allow(deprecated)]
+        let ring = rustls::crypto::ring::default_provider();
+        let tls = ureq::tls::TlsConfig::builder()
+            .provider(ureq::tls::TlsProvider::Rustls)
+            .unversioned_rustls_crypto_provider(std::sync::Arc::new(ring))
+            .root_certs(ureq::tls::RootCerts::Specific(std::sync::Arc::new(roots)))
+            .build();
+        config = config.tls_config(tls);
+    }
+    config.build().into()
 }
 
 impl Client {
     /// A client with the API key from `API_KEY_ENV`.
-    pub fn new(endpoint: Endpoint, settings: Settings) -> Client {
+    pub fn new(endpoint: Endpoint, settings: Settings) -> Result<Client> {
         let key = API_KEY_ENV.iter().find_map(|v| std::env::var(v).ok().filter(|k| !k.is_empty()));
         Client::with_key(endpoint, settings, key)
     }
 
-    pub fn with_key(endpoint: Endpoint, settings: Settings, key: Option<String>) -> Client {
-        let agent: ureq::Agent = ureq::Agent::config_builder()
-            .timeout_global(Some(settings.timeout))
-            .http_status_as_error(false)
-            .build()
-            .into();
+    /// Fails only on an https endpoint whose roots cannot be read.
+    pub fn with_key(endpoint: Endpoint, settings: Settings, key: Option<String>) -> Result<Client> {
+        let roots = if endpoint.is_https() { Some(root_certs(settings.ca_file.as_deref())?) } else { None };
+        let agent = agent(&settings, roots);
         let health = Health::new(&endpoint.name(), settings.failures_max);
-        Client { endpoint, settings, agent, key, health }
+        let pool = Pool::new(endpoint.base_urls.clone(), settings.inflight_max);
+        Ok(Client { endpoint, settings, agent, key, health, pool })
+    }
+
+    /// The endpoints and their state.
+    pub fn pool(&self) -> &Pool {
+        &self.pool
     }
 
     /// Whether the endpoint is up (endpoint failures in a row).
@@ -250,12 +375,16 @@ impl Client {
     /// POSTs `body` to `/chat/completions` with retries; never fails: the
     /// outcome is in the exchange and the result. Once the endpoint is down
     /// nothing is sent and the result says so.
+    ///
+    /// Each attempt holds a campaign permit (`pool::scheduler`) and a lease
+    /// on the pool's least busy endpoint that is in. A call has `1 +
+    /// retries` attempts per endpoint of its pool, so one dead endpoint of
+    /// two costs no answer.
     pub fn chat(&self, body: Value) -> (Exchange, std::result::Result<Message, String>) {
-        let url = self.endpoint.url();
         if let Some(why) = self.health.down() {
             let e = format!("not sent: {why}");
             let ex = Exchange {
-                request: json!({ "url": url, "body": body, "attempts": [] }),
+                request: json!({ "url": self.endpoint.url(0), "body": body, "attempts": [] }),
                 response: String::new(),
                 parse_error: Some(e.clone()),
                 latency_ms: 0.0,
@@ -265,13 +394,30 @@ impl Client {
             return (ex, Err(e));
         }
         let text = serde_json::to_string(&body).expect("request serializes");
+        let sched = crate::pool::scheduler();
+        let traffic = &sched.traffic;
         let t0 = Instant::now();
         let mut attempts = Vec::new();
         let mut last_body = String::new();
+        let mut url = self.endpoint.url(0);
         let mut outcome: std::result::Result<String, String> = Err("no attempt".into());
         // Whether the last attempt failed at the endpoint (`health`).
         let mut endpoint_failed = false;
-        for attempt in 0..=self.settings.retries {
+        let mut avoid = None;
+        let max_attempts = (self.settings.retries as usize + 1) * self.pool.len();
+        for attempt in 0..max_attempts {
+            if attempt > 0 {
+                traffic.retries.fetch_add(1, Ordering::Relaxed);
+            }
+            let _permit = sched.permit();
+            let lease = {
+                traffic.waiting.fetch_add(1, Ordering::SeqCst);
+                let l = self.pool.acquire(avoid);
+                traffic.waiting.fetch_sub(1, Ordering::SeqCst);
+                l
+            };
+            let member = lease.index;
+            url = self.endpoint.url(member);
             let ta = Instant::now();
             let mut req = self.agent.post(&url).header("Content-Type", "application/json");
             if let Some(k) = &self.key {
@@ -296,7 +442,12 @@ impl Client {
                 }
             };
             let latency_ms = ta.elapsed().as_secs_f64() * 1000.0;
-            let mut a = json!({ "attempt": attempt, "status": status, "latency_ms": latency_ms });
+            let mut a = json!({
+                "attempt": attempt,
+                "endpoint": self.endpoint.base_urls[member],
+                "status": status,
+                "latency_ms": latency_ms,
+            });
             match &got {
                 Ok(b) => {
                     a["body"] = json!(b);
@@ -310,6 +461,21 @@ impl Client {
                 (Some(s), Ok(_)) => endpoint_failure(s),
                 (None, Ok(_)) => false,
             };
+            if endpoint_failed {
+                traffic.failures.fetch_add(1, Ordering::Relaxed);
+                if status == Some(429) {
+                    traffic.throttled.fetch_add(1, Ordering::Relaxed);
+                }
+                // One endpoint: the call's own doubling, as without a pool.
+                // Several: the endpoint's failures in a row, so a dead one
+                // is tried less and less often while the others serve.
+                let exponent = if self.pool.len() == 1 { attempt as u32 } else { self.pool.failures(member) };
+                lease.finish(PoolOutcome::Failed(self.settings.backoff(exponent, retry_after)));
+                avoid = Some(member);
+            } else {
+                traffic.answered.fetch_add(1, Ordering::Relaxed);
+                lease.finish(PoolOutcome::Answered);
+            }
             outcome = match (status, got) {
                 (Some(s), Ok(b)) if (200..300).contains(&s) => Ok(b),
                 (Some(s), Ok(b)) => Err(format!("http status {s}: {}", first_line(&b))),
@@ -318,9 +484,6 @@ impl Client {
             };
             if outcome.is_ok() || !retryable {
                 break;
-            }
-            if attempt < self.settings.retries {
-                std::thread::sleep(self.settings.backoff(attempt, retry_after));
             }
         }
         let latency_ms = t0.elapsed().as_secs_f64() * 1000.0;
@@ -484,7 +647,7 @@ pub struct OpenAiPolicy {
 
 impl OpenAiPolicy {
     pub fn parse(spec: &str) -> Result<OpenAiPolicy> {
-        Ok(OpenAiPolicy { client: Client::new(Endpoint::parse(spec)?, Settings::from_env()?) })
+        Ok(OpenAiPolicy { client: Client::new(Endpoint::parse(spec)?, Settings::from_env()?)? })
     }
 
     /// The request body for one sample: the policy prompt as the system
@@ -738,7 +901,7 @@ pub fn parse_repair(answer: &str, tools: &[ToolSpec]) -> (Vec<Action>, Option<St
 
 impl OpenAiCoach {
     pub fn parse(spec: &str) -> Result<OpenAiCoach> {
-        Ok(OpenAiCoach { client: Client::new(Endpoint::parse(spec)?, Settings::from_env()?) })
+        Ok(OpenAiCoach { client: Client::new(Endpoint::parse(spec)?, Settings::from_env()?)? })
     }
 
     fn ask(
@@ -852,7 +1015,7 @@ pub struct OpenAiSimUser {
 
 impl OpenAiSimUser {
     pub fn parse(spec: &str) -> Result<OpenAiSimUser> {
-        Ok(OpenAiSimUser { client: Client::new(Endpoint::parse(spec)?, Settings::from_env()?) })
+        Ok(OpenAiSimUser { client: Client::new(Endpoint::parse(spec)?, Settings::from_env()?)? })
     }
 }
 
@@ -899,13 +1062,24 @@ mod tests {
     #[test]
     fn endpoints_parse() {
         let e = Endpoint::parse("openai:http://127.0.0.1:8000/v1/#qwen3-4b").unwrap();
-        assert_eq!(e.url(), "http://127.0.0.1:8000/v1/chat/completions");
+        assert_eq!(e.url(0), "http://127.0.0.1:8000/v1/chat/completions");
+        let p = Endpoint::parse("openai:http://a:8000/v1,https://b/v1/#Qwen/Qwen3-4B").unwrap();
+        assert_eq!(p.base_urls, ["http://a:8000/v1", "https://b/v1"]);
+        assert_eq!(
+            (p.model.as_str(), p.name()),
+            ("Qwen/Qwen3-4B", "openai:http://a:8000/v1,https://b/v1#Qwen/Qwen3-4B".into())
+        );
+        assert!(Endpoint::parse("openai:http://a/v1,http://a/v1#m").unwrap_err().to_string().contains("listed twice"));
+        assert!(Endpoint::parse("openai:http://a/v1,#m").is_err());
         assert_eq!(e.name(), "openai:http://127.0.0.1:8000/v1#qwen3-4b");
         // A model name may itself hold '#'-free tags like ':'.
         assert_eq!(Endpoint::parse("openai:http://h:11434/v1#qwen3:4b").unwrap().model, "qwen3:4b");
-        for bad in ["openai:http://h/v1", "openai:http://h/v1#", "openai:ftp://h#m", "openai:https://h/v1#m", "x"] {
+        assert!(Endpoint::parse("openai:https://api.example/v1#m").unwrap().is_https());
+        for bad in ["openai:http://h/v1", "openai:http://h/v1#", "openai:ftp://h#m", "openai:https://#m", "x"] {
             assert!(Endpoint::parse(bad).is_err(), "{bad}");
         }
+        let e = Endpoint::parse("openai:https://u:sk-secret@h/v1#m").unwrap_err().to_string();
+        assert!(e.contains("credentials in its URL") && !e.contains("sk-secret"), "{e}");
     }
 
     #[test]

@@ -3,9 +3,9 @@
 //! errors, timeouts, 429 and 5xx but not on 400; tool-call, text
 //! `<tool_call>` and garbage replies; the policy, coach and SimUser through
 //! `magma gen`, with every request accounted for in the log, the API key
-//! nowhere in the lake, replay without the server, and `--concurrency`
-//! leaving the lake's structure (or, for a deterministic policy, its bytes)
-//! unchanged. An opt-in smoke test (`MAGMA_SMOKE_LLM=1`) runs a real small
+//! nowhere in the lake, https against a CA the test makes, replay without
+//! the server, and `--concurrency` leaving the lake's structure (or, for a
+//! deterministic policy, its bytes) unchanged. An opt-in smoke test (`MAGMA_SMOKE_LLM=1`) runs a real small
 //! model served by llama.cpp's server.
 
 use std::collections::BTreeMap;
@@ -34,7 +34,7 @@ fn settings(retries: u32) -> Settings {
 
 fn client(stub: &Stub, retries: u32) -> Client {
     let ep = Endpoint::parse(&format!("openai:{}#stub-model", stub.base_url())).unwrap();
-    Client::with_key(ep, settings(retries), Some(KEY.into()))
+    Client::with_key(ep, settings(retries), Some(KEY.into())).unwrap()
 }
 
 fn ok_text(t: &str) -> Reply {
@@ -311,46 +311,61 @@ fn structure(events: &[Event]) -> Vec<Value> {
 
 #[test]
 fn concurrency_changes_neither_ids_nor_order() {
-    // Deterministic policy: byte-identical lakes.
-    let (a, b) = (scratch("conc-a"), scratch("conc-b"));
-    for (lake, c) in [(&a, "1"), (&b, "5")] {
-        let l = lake.to_str().unwrap();
-        let r = magma(&[
-            "gen",
-            "--lake",
-            l,
-            "--run",
-            "c",
-            "--collector",
-            "magma-gen",
-            "--tasks",
-            "12",
-            "--branching",
-            "2",
-            "--seed",
-            "3",
-            "--concurrency",
-            c,
-        ]);
-        assert_eq!(r.code, 0, "{r:?}");
+    // Deterministic policy: byte-identical lakes at any --concurrency.
+    let lakes: Vec<_> = ["1", "5", "64"]
+        .iter()
+        .map(|c| {
+            let lake = scratch(&format!("conc-{c}"));
+            let l = lake.to_str().unwrap();
+            let r = magma(&[
+                "gen",
+                "--lake",
+                l,
+                "--run",
+                "c",
+                "--collector",
+                "magma-gen",
+                "--tasks",
+                "12",
+                "--branching",
+                "2",
+                "--seed",
+                "3",
+                "--concurrency",
+                c,
+            ]);
+            assert_eq!(r.code, 0, "{r:?}");
+            lake
+        })
+        .collect();
+    for lake in &lakes[1..] {
+        assert_eq!(digests(&lakes[0]), digests(lake));
     }
-    assert_eq!(digests(&a), digests(&b));
     // A served policy answering by request content, with replies slower
-    // for some requests so they arrive out of order: same structure.
-    let stub = Stub::start(|_, body| {
-        let turns = body["messages"].as_array().map_or(0, Vec::len) as u64;
-        let (name, arguments) = first_tool_call(body);
-        let reply = if turns.is_multiple_of(3) {
-            Reply::Text("Done.".into())
-        } else {
-            Reply::ToolCall { content: String::new(), name, arguments }
-        };
-        Reply::Delay(Duration::from_millis(5 * (turns % 4)), Box::new(reply))
-    });
-    let spec = format!("openai:{}#stub-model", stub.base_url());
-    let (c, d) = (scratch("conc-c"), scratch("conc-d"));
-    for (lake, n) in [(&c, "1"), (&d, "6")] {
+    // for some requests so they arrive out of order: the same structure at
+    // any --concurrency, with one endpoint or a pool of two, and never more
+    // requests at once than --concurrency (the B = 2 samples of a state
+    // included).
+    use std::sync::atomic::{AtomicUsize, Ordering::SeqCst};
+    let (now, peak) = (std::sync::Arc::new(AtomicUsize::new(0)), std::sync::Arc::new(AtomicUsize::new(0)));
+    let responder = {
+        let (now, peak) = (now.clone(), peak.clone());
+        move |_: usize, body: &Value| {
+            peak.fetch_max(now.fetch_add(1, SeqCst) + 1, SeqCst);
+            let turns = body["messages"].as_array().map_or(0, Vec::len) as u64;
+            std::thread::sleep(Duration::from_millis(5 * (turns % 4)));
+            now.fetch_sub(1, SeqCst);
+            by_content(body)
+        }
+    };
+    let (a, b) = (Stub::start(responder.clone()), Stub::start(responder));
+    let one = format!("openai:{}#stub-model", a.base_url());
+    let pool = format!("openai:{},{}#stub-model", a.base_url(), b.base_url());
+    let mut runs = Vec::new();
+    for (n, spec) in [("1", &one), ("6", &one), ("32", &one), ("16", &pool)] {
+        let lake = scratch(&format!("conc-served-{n}"));
         let l = lake.to_str().unwrap();
+        peak.store(0, SeqCst);
         let r = magma(&[
             "gen",
             "--lake",
@@ -358,17 +373,28 @@ fn concurrency_changes_neither_ids_nor_order() {
             "--run",
             "s",
             "--collector",
-            "rollout",
+            "magma-gen",
+            "--branching",
+            "2",
             "--tasks",
-            "10",
+            "8",
             "--policy",
-            &spec,
+            spec,
             "--concurrency",
             n,
         ]);
         assert_eq!(r.code, 0, "{r:?}");
+        let n: usize = n.parse().unwrap();
+        let p = peak.load(SeqCst);
+        assert!(p <= n, "{p} requests at once at --concurrency {n}");
+        if n > 1 {
+            assert!(p > 1, "--concurrency {n} sent one request at a time");
+        }
+        runs.push(answered_structure(&run_events(&lake, "s"), spec));
     }
-    assert_eq!(structure(&run_events(&c, "s")), structure(&run_events(&d, "s")));
+    for r in &runs[1..] {
+        same_events(r, &runs[0]);
+    }
 }
 
 #[test]
@@ -518,9 +544,9 @@ fn bad_specs_are_one_line_errors() {
     let lake = scratch("bad");
     let l = lake.to_str().unwrap();
     for (flag, value, needle) in [
-        ("--policy", "openai:https://api.example/v1#m", "plain http only"),
+        ("--policy", "openai:https://user:sk-in-url@api.example/v1#m", "credentials in its URL"),
         ("--policy", "openai:http://127.0.0.1:1/v1", "no #<model>"),
-        ("--coach", "openai:nope#m", "must start with http://"),
+        ("--coach", "openai:nope#m", "must start with http:// or https://"),
         ("--simuser", "chatty", "unknown simuser"),
     ] {
         let mut args = vec!["gen", "--lake", l, "--run", "x", "--collector", "magma-gen", "--tasks", "1"];
@@ -623,7 +649,7 @@ fn endpoint_failures_in_a_row_take_the_endpoint_down_and_later_calls_are_not_sen
         let script = replies.clone();
         let stub = Stub::start(move |i, _| script.get(i).cloned().unwrap_or(Reply::Text("ok".into())));
         let ep = Endpoint::parse(&format!("openai:{}#m", stub.base_url())).unwrap();
-        let c = Client::with_key(ep, Settings { failures_max: bound, ..settings(0) }, None);
+        let c = Client::with_key(ep, Settings { failures_max: bound, ..settings(0) }, None).unwrap();
         for _ in 0..replies.len() {
             let _ = c.chat(json!({}));
         }
@@ -784,5 +810,305 @@ fn a_dead_policy_coach_or_simuser_endpoint_is_a_one_line_error() {
         assert!(r.stderr.contains("0 of 1 batches committed"), "{}", r.stderr);
     }
     let r = magma(&["lake", "check", "--lake", l]);
+    assert_eq!(r.code, 0, "{r:?}");
+}
+
+/// A CA made for the test, and an https stub on 127.0.0.1 whose certificate
+/// it signed; the CA's PEM file in `dir`.
+fn tls_stub(
+    dir: &Path,
+    responder: impl Fn(usize, &Value) -> Reply + Send + Sync + 'static,
+) -> (Stub, std::path::PathBuf) {
+    use rcgen::{BasicConstraints, CertificateParams, IsCa, Issuer, KeyPair, KeyUsagePurpose};
+    let mut ca = CertificateParams::new(Vec::new()).unwrap();
+    ca.is_ca = IsCa::Ca(BasicConstraints::Unconstrained);
+    ca.key_usages = vec![KeyUsagePurpose::KeyCertSign, KeyUsagePurpose::DigitalSignature];
+    ca.distinguished_name.push(rcgen::DnType::CommonName, "magma test CA");
+    let ca_key = KeyPair::generate().unwrap();
+    let ca_cert = ca.self_signed(&ca_key).unwrap();
+    let issuer = Issuer::new(ca, ca_key);
+    let leaf = CertificateParams::new(vec!["127.0.0.1".to_string(), "localhost".to_string()]).unwrap();
+    let leaf_key = KeyPair::generate().unwrap();
+    let leaf_cert = leaf.signed_by(&leaf_key, &issuer).unwrap();
+    #[allow(deprecated)]
+    let ring = rustls::crypto::ring::default_provider();
+    let config = rustls::ServerConfig::builder_with_provider(std::sync::Arc::new(ring))
+        .with_safe_default_protocol_versions()
+        .unwrap()
+        .with_no_client_auth()
+        .with_single_cert(
+            vec![leaf_cert.der().clone(), ca_cert.der().clone()],
+            rustls::pki_types::PrivateKeyDer::Pkcs8(leaf_key.serialize_der().into()),
+        )
+        .unwrap();
+    std::fs::create_dir_all(dir).unwrap();
+    let pem = dir.join("ca.pem");
+    std::fs::write(&pem, ca_cert.pem()).unwrap();
+    (Stub::start_tls(std::sync::Arc::new(config), responder), pem)
+}
+
+#[test]
+fn https_with_a_private_ca_and_the_key_in_no_log() {
+    let dir = scratch("https");
+    let (stub, ca) = tls_stub(&dir.join("ca"), |_, body| {
+        if body["tools"].as_array().is_some_and(|t| !t.is_empty()) {
+            by_content(body)
+        } else {
+            Reply::Text("hi".into())
+        }
+    });
+    assert!(stub.base_url().starts_with("https://127.0.0.1:"));
+    let ep = Endpoint::parse(&format!("openai:{}#stub-model", stub.base_url())).unwrap();
+    // Only the system's roots: the self-signed CA is refused, the request
+    // never reaches the server, and the key is in no error.
+    let (ex, r) = Client::with_key(ep.clone(), settings(0), Some(KEY.into())).unwrap().chat(json!({"messages": []}));
+    let e = r.unwrap_err();
+    assert!(e.starts_with("transport: ") && e.to_lowercase().contains("certificate"), "{e}");
+    assert!(!e.contains(KEY) && !serde_json::to_string(&ex.request).unwrap().contains(KEY));
+    assert_eq!(stub.received().len(), 0);
+    // The CA passed as MAGMA_CA_FILE: answered over TLS, with the key in
+    // the Authorization header only.
+    let trusted = Settings { ca_file: Some(ca.clone()), ..settings(0) };
+    let c = Client::with_key(ep.clone(), trusted, Some(KEY.into())).unwrap();
+    let (ex, r) = c.chat(json!({"messages": [{"role": "user", "content": "hi"}]}));
+    assert_eq!(r.unwrap().content, "hi");
+    assert_eq!(ex.request["attempts"][0]["status"], 200);
+    assert_eq!(stub.received().len(), 1);
+    assert_eq!(stub.received()[0].authorization.as_deref(), Some(format!("Bearer {KEY}").as_str()));
+    assert!(!serde_json::to_string(&ex.request).unwrap().contains(KEY));
+    // A CA file that is not one: a one-line error before anything is sent.
+    std::fs::write(dir.join("bad.pem"), "not a certificate").unwrap();
+    let bad = Settings { ca_file: Some(dir.join("bad.pem")), ..settings(0) };
+    let e = Client::with_key(ep, bad, None).err().expect("a bad CA file").to_string();
+    assert!(e.contains("MAGMA_CA_FILE") && e.contains("no certificate"), "{e}");
+    // A whole campaign over https: the lake, stdout and stderr never hold
+    // the key, and replay needs no server.
+    let lake = dir.join("lake");
+    let l = lake.to_str().unwrap();
+    let spec = format!("openai:{}#stub-model", stub.base_url());
+    let args = ["gen", "--lake", l, "--run", "h", "--collector", "rollout", "--tasks", "4", "--policy", &spec];
+    let r = magma_env(&args, &[("MAGMA_CA_FILE", ca.to_str().unwrap())]);
+    assert_eq!(r.code, 0, "{r:?}");
+    assert!(!r.stdout.contains(KEY) && !r.stderr.contains(KEY));
+    let calls = run_events(&lake, "h").iter().filter(|e| matches!(e, Event::ModelCall(_))).count();
+    assert!(calls >= 4 && stub.received().len() > calls, "{calls} calls, {} requests", stub.received().len());
+    no_file_contains(&lake, KEY);
+    // Without the CA the campaign stops at its first calls, and says why.
+    let args = ["gen", "--lake", l, "--run", "u", "--collector", "rollout", "--tasks", "4", "--policy", &spec];
+    let r = magma_env(&args, &[("MAGMA_OPENAI_FAILURES_MAX", "2"), ("MAGMA_OPENAI_RETRIES", "0")]);
+    magma_tests::assert_one_line_error(&r, "failed 2 calls in a row");
+    assert!(r.stderr.to_lowercase().contains("certificate") && !r.stderr.contains(KEY), "{}", r.stderr);
+    drop(stub);
+    let r = magma(&["replay", "verify", "--lake", l, "--run", "h"]);
+    assert_eq!(r.code, 0, "{r:?}");
+}
+
+/// Polls `cond` every 5 ms for up to 10 s.
+fn wait_for(what: &str, cond: impl Fn() -> bool) {
+    let t0 = std::time::Instant::now();
+    while !cond() {
+        assert!(t0.elapsed() < Duration::from_secs(10), "timed out waiting for {what}");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}
+
+#[test]
+fn retry_after_holds_the_whole_endpoint_back() {
+    let stub = Stub::start(|i, _| if i == 0 { Reply::TooMany(1) } else { Reply::Text("ok".into()) });
+    let c = client(&stub, 2);
+    std::thread::scope(|s| {
+        let a = s.spawn(|| c.chat(json!({"messages": []})));
+        // Once the 429 has taken the endpoint out, a second call waits too.
+        wait_for("the 429", || c.pool().status()[0].1.is_some());
+        let (ex, r) = c.chat(json!({"messages": []}));
+        assert_eq!(r.unwrap().content, "ok");
+        assert_eq!(ex.request["attempts"].as_array().unwrap().len(), 1);
+        let (ex, r) = a.join().unwrap();
+        assert_eq!(r.unwrap().content, "ok");
+        let statuses: Vec<&Value> = ex.request["attempts"].as_array().unwrap().iter().map(|a| &a["status"]).collect();
+        assert_eq!(statuses, [&json!(429), &json!(200)]);
+    });
+    let r = stub.received();
+    assert_eq!(r.len(), 3);
+    // The backoff is 5 ms; Retry-After: 1 is what held both back.
+    for later in &r[1..] {
+        let gap = later.at - r[0].at;
+        assert!(gap >= Duration::from_millis(950), "sent {gap:?} after the 429");
+    }
+}
+
+/// A stub whose replies take `ms` and which counts the requests it holds at
+/// once: the stub and its peak.
+fn counting_stub(ms: u64) -> (Stub, std::sync::Arc<std::sync::atomic::AtomicUsize>) {
+    use std::sync::atomic::{AtomicUsize, Ordering::SeqCst};
+    let (now, peak) = (std::sync::Arc::new(AtomicUsize::new(0)), std::sync::Arc::new(AtomicUsize::new(0)));
+    let p = peak.clone();
+    let stub = Stub::start(move |_, _| {
+        p.fetch_max(now.fetch_add(1, SeqCst) + 1, SeqCst);
+        std::thread::sleep(Duration::from_millis(ms));
+        now.fetch_sub(1, SeqCst);
+        Reply::Text("ok".into())
+    });
+    (stub, peak)
+}
+
+#[test]
+fn the_inflight_cap_bounds_each_endpoint_and_the_pool_spreads_the_load() {
+    use std::sync::atomic::Ordering::SeqCst;
+    // `check(endpoints, cap, calls)`: each endpoint's peak of requests held
+    // at once is the cap, and the calls are shared evenly.
+    fn check(endpoints: usize, cap: usize, calls: usize) {
+        let stubs: Vec<_> = (0..endpoints).map(|_| counting_stub(60)).collect();
+        let urls: Vec<String> = stubs.iter().map(|(s, _)| s.base_url()).collect();
+        let ep = Endpoint::parse(&format!("openai:{}#m", urls.join(","))).unwrap();
+        let c = Client::with_key(ep, Settings { inflight_max: cap, ..settings(0) }, None).unwrap();
+        std::thread::scope(|s| {
+            let hs: Vec<_> = (0..calls).map(|_| s.spawn(|| c.chat(json!({"messages": []})))).collect();
+            for h in hs {
+                let (ex, r) = h.join().unwrap();
+                assert!(r.is_ok(), "{:?}", ex.request);
+                // The row names the endpoint that answered.
+                let answered = ex.request["attempts"][0]["endpoint"].as_str().unwrap();
+                assert_eq!(ex.request["url"], format!("{answered}/chat/completions"));
+            }
+        });
+        for (stub, peak) in &stubs {
+            assert_eq!(peak.load(SeqCst), cap, "{endpoints} endpoints, cap {cap}");
+            assert_eq!(stub.received().len(), calls / endpoints);
+        }
+    }
+    check(1, 2, 6);
+    check(2, 1, 4);
+    check(2, 3, 12);
+}
+
+#[test]
+fn a_progress_line_reports_requests_in_flight_while_tasks_run() {
+    let stub = Stub::start(|_, body| Reply::Delay(Duration::from_millis(120), Box::new(by_content(body))));
+    let lake = scratch("progress");
+    let l = lake.to_str().unwrap();
+    let spec = format!("openai:{}#stub-model", stub.base_url());
+    let args = [
+        "gen",
+        "--lake",
+        l,
+        "--run",
+        "p",
+        "--collector",
+        "rollout",
+        "--tasks",
+        "8",
+        "--policy",
+        &spec,
+        "--concurrency",
+        "2",
+    ];
+    let r = magma_env(&args, &[("MAGMA_PROGRESS_S", "0.3")]);
+    assert_eq!(r.code, 0, "{r:?}");
+    let lines: Vec<&str> = r.stderr.lines().filter(|l| l.contains("; requests: ")).collect();
+    assert!(lines.len() >= 2, "{}", r.stderr);
+    // `p: 1/8 tasks, 0.6s, ...; requests: 2 in flight of 2, 1 waiting, 12.2 answered/s, 0 retries, 0 failures (0 throttled)`
+    let busy = lines.iter().any(|l| {
+        let req = l.split("; requests: ").nth(1).unwrap();
+        let in_flight: usize = req.split(' ').next().unwrap().parse().unwrap();
+        let rate: f64 = req.split(", ").nth(2).unwrap().split(' ').next().unwrap().parse().unwrap();
+        in_flight > 0
+            && in_flight <= 2
+            && req.contains(" in flight of 2, ")
+            && rate > 0.0
+            && req.ends_with("0 retries, 0 failures (0 throttled)")
+    });
+    assert!(busy, "{}", r.stderr);
+}
+
+/// The events with what depends on timing and on which endpoint answered
+/// (latencies, attempts, URLs) blanked and the spec `spec` named SPEC.
+fn answered_structure(events: &[Event], spec: &str) -> Vec<String> {
+    structure(events)
+        .into_iter()
+        .map(|mut v| {
+            if v["request"].get("attempts").is_some() {
+                v["request"]["attempts"] = json!(null);
+                v["request"]["url"] = json!(null);
+            }
+            v.to_string().replace(spec, "SPEC")
+        })
+        .collect()
+}
+
+fn same_events(got: &[String], want: &[String]) {
+    assert_eq!(got.len(), want.len());
+    if let Some(i) = (0..got.len()).find(|&i| got[i] != want[i]) {
+        panic!("event {i} differs:\n{}\n{}", &got[i][..got[i].len().min(600)], &want[i][..want[i].len().min(600)]);
+    }
+}
+
+#[test]
+fn a_pool_survives_one_endpoint_killed_mid_campaign_and_uses_it_again_once_restarted() {
+    let args = |l: &str, spec: &str| -> Vec<String> {
+        let a = ["gen", "--lake", l, "--run", "k", "--collector", "rollout", "--tasks", "32", "--concurrency", "4"];
+        let mut a: Vec<String> = a.iter().map(|s| s.to_string()).collect();
+        a.extend(["--policy".to_string(), spec.to_string()]);
+        a
+    };
+    let run = |a: &[String]| magma(&a.iter().map(String::as_str).collect::<Vec<_>>());
+    // The reference: one endpoint that never fails.
+    let reference = Stub::start(|_, body| by_content(body));
+    let r0 = scratch("pool-ref");
+    let r = run(&args(r0.to_str().unwrap(), &format!("openai:{}#stub-model", reference.base_url())));
+    assert_eq!(r.code, 0, "{r:?}");
+    let calls = run_events(&r0, "k").iter().filter(|e| matches!(e, Event::ModelCall(_))).count();
+    assert!(calls >= 60, "{calls} calls");
+    // Two endpoints; B is killed after its 10th request and restarted on
+    // its port once A has answered 20 more.
+    let a = Stub::start(|_, body| by_content(body));
+    let b = Stub::start(|_, body| by_content(body));
+    let (b_url, b_port) = (b.base_url(), b.port());
+    let restarted = std::sync::Arc::new(std::sync::Mutex::new(None::<Stub>));
+    let lake = scratch("pool");
+    let l = lake.to_str().unwrap();
+    let spec = format!("openai:{},{}#stub-model", a.base_url(), b_url);
+    let r = {
+        let restarted = restarted.clone();
+        let a = &a;
+        std::thread::scope(|s| {
+            s.spawn(|| {
+                wait_for("B's 10th request", || b.received().len() >= 10);
+                drop(b);
+                let at_kill = a.received().len();
+                wait_for("20 more answers from A", || a.received().len() >= at_kill + 20);
+                *restarted.lock().unwrap() = Some(Stub::start_on(b_port, |_, body| by_content(body)));
+            });
+            run(&args(l, &spec))
+        })
+    };
+    assert_eq!(r.code, 0, "{r:?}");
+    let events = run_events(&lake, "k");
+    let policy = policy_calls(&events);
+    // Nothing lost: every call answered, none twice, and the lake is the
+    // one-endpoint run's but for who answered and when.
+    assert_eq!(policy.len(), calls);
+    assert!(policy.iter().all(|c| c.parse_error.is_none()), "every call answered");
+    let reference_spec = format!("openai:{}#stub-model", reference.base_url());
+    same_events(&answered_structure(&events, &spec), &answered_structure(&run_events(&r0, "k"), &reference_spec));
+    let mut by_endpoint = BTreeMap::new();
+    let mut refused = 0;
+    for c in &policy {
+        assert_eq!(c.model, spec);
+        let attempts = c.request["attempts"].as_array().unwrap();
+        let last = attempts.last().unwrap();
+        assert_eq!(last["status"], 200);
+        assert_eq!(c.request["url"], format!("{}/chat/completions", last["endpoint"].as_str().unwrap()));
+        *by_endpoint.entry(last["endpoint"].as_str().unwrap().to_string()).or_insert(0) += 1;
+        for f in &attempts[..attempts.len() - 1] {
+            assert_eq!(f["endpoint"], b_url.as_str(), "only B failed: {f}");
+            refused += 1;
+        }
+    }
+    assert!(refused >= 1, "some request met B dead");
+    let back = restarted.lock().unwrap().as_ref().map_or(0, |s| s.received().len());
+    assert!(back >= 1, "B was used again once restarted ({by_endpoint:?})");
+    assert_eq!(by_endpoint.len(), 2, "{by_endpoint:?}");
+    let r = magma(&["replay", "verify", "--lake", l, "--run", "k"]);
     assert_eq!(r.code, 0, "{r:?}");
 }

@@ -571,6 +571,26 @@ impl Lake {
                 if p.file_stem().is_none_or(|s| s.to_string_lossy() != c.batch) {
                     return Err(Error::corrupt(&p, format!("names batch {:?}", c.batch)));
                 }
+                // Segment bounds rise strictly and end at the file's size:
+                // readers slice files by them.
+                for f in &c.files {
+                    let mut prev = 0;
+                    for seg in &f.segments {
+                        if seg.0 <= prev || seg.0 > f.bytes {
+                            return Err(Error::corrupt(
+                                &p,
+                                format!("{}: segment bound {} out of order (file of {} bytes)", f.path, seg.0, f.bytes),
+                            ));
+                        }
+                        prev = seg.0;
+                    }
+                    if !f.segments.is_empty() && prev != f.bytes {
+                        return Err(Error::corrupt(
+                            &p,
+                            format!("{}: segments end at {prev}, not at {} bytes", f.path, f.bytes),
+                        ));
+                    }
+                }
                 Ok(c)
             })
             .collect()

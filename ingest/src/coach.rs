@@ -508,10 +508,13 @@ pub fn log_call(
 
 /// Logs a consultation as an intervention event, with its candidates (and
 /// the child each executed candidate produced).
+/// `calls` are the model calls the consultation made (diagnosis and
+/// correction, or AutoTraj's one repair call).
 pub fn intervention(
     tr: &mut TaskRun<'_, '_>,
     stage: &FailedStage<'_>,
-    coached: &Coached,
+    diagnosis: &Diagnosis,
+    calls: &[u64],
     candidates: Vec<Candidate>,
 ) -> Result<u64> {
     let id = tr.rec.next_intervention();
@@ -521,11 +524,11 @@ pub fn intervention(
         intervention: id,
         leaf: stage.leaf().id,
         stage: stage.verdict.stage,
-        failure_class: coached.diagnosis.failure_class,
-        diagnosed_step: coached.step(stage) as u32,
-        diagnosis: coached.diagnosis.diagnosis.clone(),
+        failure_class: diagnosis.failure_class,
+        diagnosed_step: (diagnosis.step as usize).min(stage.steps.len() - 1) as u32,
+        diagnosis: diagnosis.diagnosis.clone(),
         candidates,
-        model_calls: coached.calls.to_vec(),
+        model_calls: calls.to_vec(),
     }))?;
     Ok(id)
 }

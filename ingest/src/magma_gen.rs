@@ -347,7 +347,7 @@ impl Tree<'_, '_, '_> {
                 }
                 candidates.push(Candidate { kind: p.kind, node: node.id, action: p.action.clone(), child });
             }
-            intervention(self.tr, &stage, &coached, candidates)?;
+            intervention(self.tr, &stage, &coached.diagnosis, &coached.calls, candidates)?;
             drop(stage);
             for np in started {
                 let (np, v) = self.finish(np, &mut pending)?;
@@ -398,6 +398,26 @@ fn settle(
 /// leaf whose ancestry is farthest from every ancestry in `released` (which
 /// grows), ties to the earliest; a leaf equal to a released one only when
 /// `relaxed`.
+/// Accounts for leaves of stage `k`'s pool released because stage `j + 1`
+/// was short of parents: the relaxation budget, the parents stage `k + 1`
+/// receives, and the report.
+fn note_relaxed(
+    extra: &[Leaf],
+    j: usize,
+    k: usize,
+    relax_left: &mut usize,
+    received: &mut [usize],
+    relaxed: &mut Vec<Relaxation>,
+) {
+    *relax_left -= extra.len();
+    received[k + 1] += extra.len();
+    relaxed.extend(extra.iter().map(|l| Relaxation {
+        short_stage: j as u32 + 1,
+        from_stage: k as u32,
+        node: l.node.id,
+    }));
+}
+
 fn release(pool: &mut Vec<Leaf>, released: &mut Vec<Vec<String>>, n: usize, relaxed: bool) -> Vec<Leaf> {
     let mut out = Vec::new();
     while out.len() < n {
@@ -554,15 +574,7 @@ fn collect_tree(
         let need = short(&received, relax_left);
         if need > 0 {
             let extra = release(&mut pools[j], &mut released[j], need, true);
-            relax_left -= extra.len();
-            received[j + 1] += extra.len();
-            for l in &extra {
-                tree.report.relaxed.push(Relaxation {
-                    short_stage: j as u32 + 1,
-                    from_stage: j as u32,
-                    node: l.node.id,
-                });
-            }
+            note_relaxed(&extra, j, j, &mut relax_left, &mut received, &mut tree.report.relaxed);
             out.extend(extra);
         }
         if !out.is_empty() {
@@ -573,15 +585,7 @@ fn collect_tree(
             && let Some(k) = (0..j).rev().find(|&k| !pools[k].is_empty())
         {
             let extra = release(&mut pools[k], &mut released[k], need, true);
-            relax_left -= extra.len();
-            received[k + 1] += extra.len();
-            for l in &extra {
-                tree.report.relaxed.push(Relaxation {
-                    short_stage: j as u32 + 1,
-                    from_stage: k as u32,
-                    node: l.node.id,
-                });
-            }
+            note_relaxed(&extra, j, k, &mut relax_left, &mut received, &mut tree.report.relaxed);
             work.entry(k + 1).or_default().extend(extra);
         }
     }

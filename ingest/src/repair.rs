@@ -242,19 +242,7 @@ fn log_repair(tr: &mut TaskRun<'_, '_>, coach: &dyn Coach, steps: &[Step], verdi
         .map(|a| Candidate { kind: CandidateKind::Correction, node: from.id, action: a.clone(), child: None })
         .into_iter()
         .collect();
-    let id = tr.rec.next_intervention();
-    tr.rec.emit(Event::Intervention(Intervention {
-        run: tr.rec.run.clone(),
-        task: tr.rec.task,
-        intervention: id,
-        leaf: stage.leaf().id,
-        stage: verdict.stage,
-        failure_class: repair.diagnosis.failure_class,
-        diagnosed_step: l as u32,
-        diagnosis: repair.diagnosis.diagnosis.clone(),
-        candidates,
-        model_calls: vec![call],
-    }))?;
+    let id = crate::coach::intervention(tr, &stage, &repair.diagnosis, &[call], candidates)?;
     let mut imagined = from.world.imagined();
     let mut prompt = Vec::new();
     let mut logged = 0;

@@ -46,8 +46,8 @@ fi
 # (one feature resolution, so nothing builds twice); bench_exe prints the
 # path of one bench's executable.
 if want logging || want mcap || want replay || want scale; then
-  cargo bench --quiet -p magma-ingest -p magma-replay --no-run --message-format=json > "$out/build.json"
-  cargo build --release --quiet -p magma-ingest -p magma-replay --example scale_gen
+  cargo bench --quiet -p magma-collect -p magma-replay --no-run --message-format=json > "$out/build.json"
+  cargo build --release --quiet -p magma-collect -p magma-replay --example scale_gen
 fi
 bench_exe() {
   python3 -c 'import json, sys

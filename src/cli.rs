@@ -6,7 +6,7 @@
 use std::path::PathBuf;
 
 use clap::{Args, Parser, Subcommand};
-use magma_ingest::collector::Collector;
+use magma_collect::collector::Collector;
 use magma_query::export::ExportFormat;
 use magma_query::format::Format;
 use magma_query::remote::{LakeLocation, S3Url};
@@ -212,7 +212,7 @@ pub struct GenArgs {
     pub concurrency: usize,
     /// Consecutive tasks per batch: the unit of commit and of --resume, and one Parquet file per
     /// table. Larger batches mean fewer, larger files (faster SQL) and more work lost to a kill.
-    #[arg(long, default_value_t = magma_ingest::generate::BATCH_TASKS)]
+    #[arg(long, default_value_t = magma_collect::generate::BATCH_TASKS)]
     pub batch_tasks: usize,
     /// Collect only shard K of N (K from 0) of the plan, into the same run as the other shards:
     /// batch b is shard b mod N's. `auto`: from SLURM_ARRAY_TASK_ID (placed by

@@ -7,12 +7,12 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::Result;
-use magma_ingest::Lake;
-use magma_ingest::check::check;
-use magma_ingest::collector::Collector;
-use magma_ingest::generate::{GenConfig, run_collection};
-use magma_ingest::lake_replay::verify;
-use magma_ingest::plan::Plan;
+use magma_collect::collector::Collector;
+use magma_collect::generate::{GenConfig, run_collection};
+use magma_collect::plan::Plan;
+use magma_lake::Lake;
+use magma_lake::check::check;
+use magma_lake::lake_replay::verify;
 use magma_query::export::{ExportFormat, export_sft};
 use magma_query::metrics::table2;
 use magma_query::report::write_report;

@@ -9,6 +9,7 @@
 
 #[macro_use]
 mod output;
+mod campaign;
 mod cli;
 mod commands;
 mod demo;
@@ -58,7 +59,7 @@ fn main() -> ExitCode {
         }
         Err(e) => {
             errln!("{}", output::clap_one_line(&e));
-            return ExitCode::from(magma_ingest::ErrorKind::Usage.exit_status());
+            return ExitCode::from(magma_schemas::ErrorKind::Usage.exit_status());
         }
     };
     match run(cli).and_then(|()| output::flush_out()) {

@@ -98,15 +98,21 @@ pub fn clap_one_line(e: &clap::Error) -> String {
 }
 
 /// The exit status of a failed command, by whose problem the error is
-/// (`magma_ingest::ErrorKind::exit_status`): 2 usage, 65 data, 69 model
+/// (`magma_schemas::ErrorKind::exit_status`): 2 usage, 65 data, 69 model
 /// server, 70 a bug, 74 I/O; 1 when no error of a kind says.
 pub fn exit_status(e: &anyhow::Error) -> u8 {
-    use magma_ingest::ErrorKind;
+    use magma_schemas::ErrorKind;
     for c in e.chain() {
         if let Some(e) = c.downcast_ref::<magma_query::Error>() {
             return e.kind().exit_status();
         }
-        if let Some(e) = c.downcast_ref::<magma_ingest::Error>() {
+        if let Some(e) = c.downcast_ref::<magma_collect::Error>() {
+            return e.kind().exit_status();
+        }
+        if let Some(e) = c.downcast_ref::<magma_lake::Error>() {
+            return e.kind().exit_status();
+        }
+        if let Some(e) = c.downcast_ref::<magma_models::Error>() {
             return e.kind().exit_status();
         }
         if c.is::<magma_replay::DataError>() {
@@ -121,15 +127,15 @@ pub fn exit_status(e: &anyhow::Error) -> u8 {
 
 /// A request that cannot be served as asked (exit status 2).
 pub fn usage(message: impl std::fmt::Display) -> anyhow::Error {
-    magma_ingest::Error::Usage(message.to_string()).into()
+    magma_collect::Error::Usage(message.to_string()).into()
 }
 
 /// Data at `path` that is not what it should be (exit status 65).
 pub fn data(path: &Path, message: impl std::fmt::Display) -> anyhow::Error {
-    magma_ingest::Error::corrupt(path, message).into()
+    magma_collect::Error::corrupt(path, message).into()
 }
 
 /// A broken invariant of this program's own (exit status 70).
 pub fn internal(message: impl std::fmt::Display) -> anyhow::Error {
-    magma_ingest::Error::Internal(message.to_string()).into()
+    magma_collect::Error::Internal(message.to_string()).into()
 }

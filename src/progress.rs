@@ -69,7 +69,7 @@ impl Progress {
     /// last line, retries, endpoint failures (429s among them), and each
     /// endpoint's in-flight limit (by base URL).
     fn requests(&self) -> String {
-        let t = magma_ingest::pool::scheduler().snapshot();
+        let t = magma_models::pool::scheduler().snapshot();
         if t.answered + t.failures == 0 && t.in_flight == 0 {
             return String::new();
         }
@@ -83,7 +83,7 @@ impl Progress {
         // Each endpoint's adaptive in-flight limit: whether the servers
         // take what --concurrency offers.
         let limits: Vec<String> =
-            magma_ingest::pool::scheduler().endpoint_limits().iter().map(|(_, l)| l.to_string()).collect();
+            magma_models::pool::scheduler().endpoint_limits().iter().map(|(_, l)| l.to_string()).collect();
         format!(
             "; requests: {} in flight of {}, {} waiting, {rate:.1} answered/s, {} retries, {} failures ({} throttled); \
              endpoint limits: {}",

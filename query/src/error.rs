@@ -2,7 +2,7 @@
 //! a bug; [`Error::kind`] says whose problem it is.
 
 use datafusion::error::DataFusionError;
-use magma_ingest::ErrorKind as Kind;
+use magma_lake::ErrorKind as Kind;
 
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
@@ -16,7 +16,7 @@ pub enum Error {
     /// The lake (or a row read from it) is damaged, or the lake layer
     /// failed; its own error says which.
     #[error(transparent)]
-    Lake(#[from] magma_ingest::Error),
+    Lake(#[from] magma_lake::Error),
     /// DataFusion's error, kept as its type so its kind survives.
     #[error("{}", one_line(.0))]
     DataFusion(#[from] DataFusionError),
@@ -34,7 +34,7 @@ impl Error {
     /// A row read from the lake that breaks its invariants: a data error
     /// naming `path` (the file, or the table's folder) and the row.
     pub fn corrupt(path: impl Into<std::path::PathBuf>, message: impl std::fmt::Display) -> Error {
-        Error::Lake(magma_ingest::Error::corrupt(path, message))
+        Error::Lake(magma_lake::Error::corrupt(path, message))
     }
 
     pub fn kind(&self) -> Kind {
@@ -79,10 +79,10 @@ pub type Result<T> = std::result::Result<T, Error>;
 /// The lake layer's error an error carries somewhere in its chain of
 /// sources (a table provider's, the snapshot store's through Parquet and
 /// object_store, a replay function's), if any.
-pub fn lake_error_in<'a>(e: &'a (dyn std::error::Error + 'static)) -> Option<&'a magma_ingest::Error> {
+pub fn lake_error_in<'a>(e: &'a (dyn std::error::Error + 'static)) -> Option<&'a magma_lake::Error> {
     let mut cur = Some(e);
     while let Some(c) = cur {
-        if let Some(lake) = c.downcast_ref::<magma_ingest::Error>() {
+        if let Some(lake) = c.downcast_ref::<magma_lake::Error>() {
             return Some(lake);
         }
         cur = c.source();
@@ -116,7 +116,7 @@ mod tests {
         check(Error::corrupt("lake/tables/transitions/run=r", "node 3: bad"), Kind::Data);
         check(DataFusionError::Plan("no column\nx".into()).into(), Kind::Usage);
         check(DataFusionError::Internal("oops".into()).into(), Kind::Internal);
-        let lake = magma_ingest::Error::corrupt("f.parquet", "damaged");
+        let lake = magma_lake::Error::corrupt("f.parquet", "damaged");
         let wrapped = DataFusionError::Context("scan".into(), Box::new(DataFusionError::External(Box::new(lake))));
         check(wrapped.into(), Kind::Data);
         let io = std::io::Error::other("disk");

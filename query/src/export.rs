@@ -31,7 +31,7 @@ use std::sync::Arc;
 
 use arrow::array::RecordBatch;
 use arrow::datatypes::{DataType, Field, Fields, Schema, SchemaRef};
-use magma_ingest::lake_replay::node_state;
+use magma_lake::lake_replay::node_state;
 use magma_schemas::chat::{ChatMessage, action_message};
 use magma_schemas::context::Shortening;
 use magma_schemas::{Action, ToolCall, canonical_json};
@@ -405,7 +405,7 @@ fn write_parquet(path: &Path, rows: &[Value]) -> Result<()> {
     };
     let props = WriterProperties::builder()
         .set_compression(Compression::ZSTD(ZstdLevel::try_new(ZSTD_LEVEL).expect("level")))
-        .set_created_by(magma_ingest::library_string())
+        .set_created_by(magma_lake::library_string())
         .build();
     let f = fs::File::create(path).map_err(|e| io(path, e))?;
     let failed = |e: parquet::errors::ParquetError| Error::Io { path: path.to_path_buf(), message: e.to_string() };

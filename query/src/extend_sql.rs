@@ -1,35 +1,17 @@
-//! `magma gen --extend --from-sql`: the nodes a query returns, re-executed
-//! as `--from-node` re-executes them (`magma_ingest::extend`). Here because
-//! the query needs DataFusion and the extension needs the collectors: this
-//! crate sits above both. The query must return a `node` column, and a
+//! `magma gen --extend --from-sql`: the nodes a query returns, which the
+//! binary then re-executes as `--from-node` re-executes them
+//! (`magma_collect::extend`; the glue is in `src/commands/collect.rs`,
+//! above both crates). The query must return a `node` column, and a
 //! `run` column when the lake holds more than one run (node ids repeat
 //! across runs); every row must name a node of the run being extended. The
 //! extension is named by the query's text and `B`, so the same call again
 //! adds nothing, even though the branches it added may match the query.
 
-use std::path::Path;
-
 use arrow::array::{Array, AsArray};
 use arrow::datatypes::{DataType, Int64Type};
-use magma_ingest::Lake;
-use magma_ingest::extend::{Extended, Source, extend_from};
 
+use crate::LakeSession;
 use crate::error::{Error, Result};
-use crate::{LakeSession, SessionOptions};
-
-/// Extends `run` of the lake at `root` under every node `sql` returns.
-pub fn extend_from_sql(root: &Path, run: &str, sql: &str, branching: Option<u32>) -> Result<Extended> {
-    // A query read from a file ends with a newline the same query typed
-    // inline does not have; both name one extension.
-    let sql = sql.trim();
-    let lake = Lake::open(root)?;
-    lake.require_run(run)?;
-    let nodes = || -> magma_ingest::Result<Vec<u64>> {
-        let found = LakeSession::open(root, &SessionOptions::default()).and_then(|s| query_nodes(&s, sql, run));
-        found.map_err(|e| magma_ingest::Error::Usage(e.to_string()))
-    };
-    Ok(extend_from(&lake, run, Source::Query { sql, nodes: &nodes }, branching)?)
-}
 
 /// The node ids of `run` that `sql` returns, in the order returned.
 pub fn query_nodes(session: &LakeSession, sql: &str, run: &str) -> Result<Vec<u64>> {

@@ -18,7 +18,6 @@ pub mod metrics;
 pub mod remote;
 pub mod replay_fn;
 pub mod report;
-pub mod reproduce;
 pub mod session;
 pub mod snapshot;
 pub mod views;

@@ -36,8 +36,8 @@ use std::time::Duration;
 
 use bytes::Bytes;
 use futures::stream::{StreamExt, TryStreamExt};
-use magma_ingest::Lake;
-use magma_ingest::lake::{Commit, CommitFile, LAKE_FILE, LakeManifest, write_atomic};
+use magma_lake::Lake;
+use magma_lake::lake::{Commit, CommitFile, LAKE_FILE, LakeManifest, write_atomic};
 use object_store::aws::{AmazonS3Builder, AmazonS3ConfigKey};
 use object_store::path::Path;
 use object_store::{
@@ -299,7 +299,7 @@ impl Remote {
     /// Uploads `bytes` to `rel` unless the object there has their size and
     /// blake3: whether it was sent.
     async fn put_unless_equal(&self, rel: &str, bytes: Vec<u8>, present: Option<&ObjectMeta>) -> Result<bool> {
-        let hash = magma_ingest::lake::digest(&bytes);
+        let hash = magma_lake::lake::digest(&bytes);
         if present.is_some_and(|m| m.size == bytes.len() as u64)
             && self.stored_hash(rel).await?.as_deref() == Some(hash.as_str())
         {
@@ -452,7 +452,7 @@ impl Remote {
                         self.url
                     )));
                 }
-                let hash = magma_ingest::lake::digest(&local_manifest);
+                let hash = magma_lake::lake::digest(&local_manifest);
                 self.put(LAKE_FILE, local_manifest, &hash).await?;
                 out.uploaded += 1;
             }
@@ -495,7 +495,7 @@ impl Remote {
                     }
                 }
                 // Last: the record that makes the batch exist.
-                let hash = magma_ingest::lake::digest(&record);
+                let hash = magma_lake::lake::digest(&record);
                 out.bytes += record.len() as u64;
                 self.put(&record_rel, record, &hash).await?;
                 out.uploaded += 1;

@@ -1,7 +1,7 @@
 //! Replay inside SQL: `replay_state(run, node)`, the state as JSON text
 //! (exactly what `magma replay state --json` prints), and
 //! `replay_hash(run, node)`, the replayed state hash. Both rebuild states
-//! from the log with `magma_ingest::lake_replay`: a batch's rows are grouped
+//! from the log with `magma_lake::lake_replay`: a batch's rows are grouped
 //! by task, each task's events are read once and its nodes replayed by one
 //! `TaskReplay` (each from the deepest state already rebuilt on its path),
 //! and tasks run in parallel on rayon's pool. A NULL argument gives NULL.
@@ -16,8 +16,8 @@ use datafusion::logical_expr::{
     ColumnarValue, ScalarFunctionArgs, ScalarUDF, ScalarUDFImpl, Signature, TypeSignature, Volatility,
 };
 use datafusion::prelude::SessionContext;
-use magma_ingest::Lake;
-use magma_ingest::lake_replay::replay_each;
+use magma_lake::Lake;
+use magma_lake::lake_replay::replay_each;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 enum Kind {
@@ -115,7 +115,7 @@ impl ScalarUDFImpl for ReplayFn {
         }
         // The lake layer's error as itself, so its kind (a damaged log is
         // data, not SQL) reaches the caller.
-        let fail = |e: magma_ingest::Error| DataFusionError::External(Box::new(e));
+        let fail = |e: magma_lake::Error| DataFusionError::External(Box::new(e));
         let values = match self.kind {
             Kind::State => replay_each(
                 &self.lake,
@@ -124,7 +124,7 @@ impl ScalarUDFImpl for ReplayFn {
                 |r, node| {
                     let s = r.state(node)?;
                     if s.replayed_hash != s.node.state_hash {
-                        return Err(magma_ingest::Error::corrupt(
+                        return Err(magma_lake::Error::corrupt(
                             &r.log().path,
                             format!(
                                 "node {node}: replayed hash {} differs from the logged {}",

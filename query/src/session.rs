@@ -23,8 +23,8 @@ use datafusion::execution::object_store::ObjectStoreUrl;
 use datafusion::execution::runtime_env::RuntimeEnvBuilder;
 use datafusion::logical_expr::{LogicalPlan, SortExpr, col};
 use datafusion::prelude::{SQLOptions, SessionConfig, SessionContext};
-use magma_ingest::Lake;
-use magma_ingest::lake::resolve_path;
+use magma_lake::Lake;
+use magma_lake::lake::resolve_path;
 use magma_schemas::events::EventKind;
 use magma_schemas::tables::{PARTITION_COLUMN, schema};
 

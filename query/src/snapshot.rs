@@ -27,7 +27,7 @@ use datafusion::object_store::{
     ObjectStore, PutMultipartOptions, PutOptions, PutPayload, PutResult, RenameOptions,
 };
 use futures::stream::{self, BoxStream, StreamExt};
-use magma_ingest::lake::{CommitFile, resolve_path, segment_digest};
+use magma_lake::lake::{CommitFile, resolve_path, segment_digest};
 
 type StoreResult<T> = datafusion::object_store::Result<T>;
 
@@ -54,17 +54,17 @@ impl Entry {
         first..last.max(first)
     }
 
-    fn check(&self, i: usize, bytes: &[u8]) -> Result<(), magma_ingest::Error> {
+    fn check(&self, i: usize, bytes: &[u8]) -> Result<(), magma_lake::Error> {
         let (start, end, want) = &self.segments[i];
         let ok = match &self.whole {
-            Some(h) => magma_ingest::lake::digest(bytes) == *h,
+            Some(h) => magma_lake::lake::digest(bytes) == *h,
             None => segment_digest(bytes) == *want,
         };
         if ok {
             self.verified[i].store(true, Ordering::Relaxed);
             Ok(())
         } else {
-            Err(magma_ingest::Error::corrupt(
+            Err(magma_lake::Error::corrupt(
                 &self.fs_path,
                 format!(
                     "bytes {start}..{end} differ from the hash its commit recorded (damaged since it was committed); \
@@ -120,18 +120,18 @@ impl fmt::Debug for SnapshotStore {
 /// A store error carrying the lake layer's own error, so that its kind
 /// (a refused write is the request's, a damaged file the data's) reaches
 /// the command through DataFusion (`error::lake_error_in`).
-fn store_error(e: magma_ingest::Error) -> datafusion::object_store::Error {
+fn store_error(e: magma_lake::Error) -> datafusion::object_store::Error {
     datafusion::object_store::Error::Generic { store: "magma-lake", source: Box::new(e) }
 }
 
 /// A write or delete the snapshot refuses: the request's problem.
 fn generic(message: String) -> datafusion::object_store::Error {
-    store_error(magma_ingest::Error::Usage(message))
+    store_error(magma_lake::Error::Usage(message))
 }
 
 /// A committed file that is not what its commit recorded.
 fn damaged(path: &FsPath, message: String) -> datafusion::object_store::Error {
-    store_error(magma_ingest::Error::corrupt(path, message))
+    store_error(magma_lake::Error::corrupt(path, message))
 }
 
 /// That the store gave all of `span` of `e`'s file: a shorter read is a
@@ -571,8 +571,8 @@ mod tests {
                 path: rel.into(),
                 records: 1,
                 bytes: size as u64,
-                blake3: magma_ingest::lake::digest(&blob),
-                segments: magma_ingest::lake::segments_of(&blob, bounds),
+                blake3: magma_lake::lake::digest(&blob),
+                segments: magma_lake::lake::segments_of(&blob, bounds),
             };
             let mut damaged = blob.clone();
             damaged[size / 2 + 5] ^= 1;

@@ -6,7 +6,7 @@
 //! the one the model saw.
 //!
 //! The rule that chooses what to leave out is the collector's
-//! (`magma_ingest::context`); this is only its record.
+//! (`magma_models::context`); this is only its record.
 
 use serde::{Deserialize, Serialize};
 use serde_json::Value;

@@ -8,6 +8,7 @@
 pub mod action;
 pub mod chat;
 pub mod context;
+pub mod error_kind;
 pub mod events;
 pub mod tables;
 pub mod tool;
@@ -15,6 +16,7 @@ pub mod tool;
 pub use action::{
     Action, FailureClass, Feedback, FeedbackStatus, Observation, ObservationEvent, ToolCall, canonical_json,
 };
+pub use error_kind::ErrorKind;
 pub use tool::{ParamSpec, ParamType, ToolSpec};
 
 use serde::{Deserialize, Serialize};

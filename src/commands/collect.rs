@@ -2,14 +2,18 @@
 //! `magma eval` (a policy on a fixed suite).
 
 use std::io::IsTerminal;
+use std::path::Path;
 use std::time::Instant;
 
 use anyhow::{Context, Result};
-use magma_ingest::Lake;
-use magma_ingest::eval::{EvalConfig, Scores, Suite, SuiteKind, default_run, run_eval};
-use magma_ingest::generate::{GenConfig, run_shard};
-use magma_ingest::plan::{PLAN_TASKS_MAX, Plan};
-use magma_ingest::shard::Shard;
+use magma_collect::eval::{EvalConfig, Scores, Suite, SuiteKind, default_run, run_eval};
+use magma_collect::extend::{Extended, Source, extend_from};
+use magma_collect::generate::{GenConfig, run_shard};
+use magma_collect::plan::{PLAN_TASKS_MAX, Plan};
+use magma_lake::Lake;
+use magma_lake::shard::Shard;
+use magma_query::extend_sql::query_nodes;
+use magma_query::{LakeSession, SessionOptions};
 
 use crate::cli::{EvalArgs, GenArgs};
 use crate::output::{internal, usage};
@@ -78,8 +82,8 @@ fn extend(a: GenArgs) -> Result<()> {
         None => a.from_sql.clone(),
     };
     let r = match sql {
-        Some(sql) => magma_query::extend_sql::extend_from_sql(&a.lake, run, &sql, a.branching)?,
-        None => magma_ingest::extend::extend(&Lake::open(&a.lake)?, run, &a.from_node, a.branching)?,
+        Some(sql) => extend_from_sql(&a.lake, run, &sql, a.branching)?,
+        None => magma_collect::extend::extend(&Lake::open(&a.lake)?, run, &a.from_node, a.branching)?,
     };
     if r.already {
         outln!("run {run}: extension {} is already committed; nothing added", r.batch);
@@ -95,6 +99,20 @@ fn extend(a: GenArgs) -> Result<()> {
         );
     }
     Ok(())
+}
+
+/// Extends `run` of the lake at `root` under every node `sql` returns.
+fn extend_from_sql(root: &Path, run: &str, sql: &str, branching: Option<u32>) -> Result<Extended> {
+    // A query read from a file ends with a newline the same query typed
+    // inline does not have; both name one extension.
+    let sql = sql.trim();
+    let lake = Lake::open(root)?;
+    lake.require_run(run)?;
+    let nodes = || -> magma_collect::Result<Vec<u64>> {
+        let found = LakeSession::open(root, &SessionOptions::default()).and_then(|s| query_nodes(&s, sql, run));
+        found.map_err(|e| magma_collect::Error::Usage(e.to_string()))
+    };
+    Ok(extend_from(&lake, run, Source::Query { sql, nodes: &nodes }, branching)?)
 }
 
 pub fn eval(a: EvalArgs) -> Result<()> {

@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{Context, Result};
-use magma_ingest::Lake;
+use magma_lake::Lake;
 
 use crate::cli::{CalibrateArgs, ReproduceTable2Args};
 use crate::output::usage;
@@ -23,7 +23,7 @@ pub fn reproduce_table2(a: ReproduceTable2Args) -> Result<()> {
     let ReproduceTable2Args { seeds, seed, lake, plan, jobs, json } = a;
     let seeds: Vec<u64> = if seed.is_empty() { (1..=seeds).collect() } else { seed };
     // One line per run collected (a run already in the lake counts at once).
-    let r = magma_query::reproduce::reproduce(&lake, plan.as_deref(), &seeds, jobs, &|run, d, t| {
+    let r = crate::campaign::reproduce::reproduce(&lake, plan.as_deref(), &seeds, jobs, &|run, d, t| {
         if d == t {
             errln!("table2: {run}: {t} tasks");
         }
@@ -39,8 +39,8 @@ pub fn reproduce_table2(a: ReproduceTable2Args) -> Result<()> {
 /// `magma calibrate` against a targets file: fits each profile, prints the
 /// targets beside what the fit achieves, writes the profile files.
 fn calibrate_paper(targets: Option<&Path>, only: &[String], out: Option<&Path>) -> Result<()> {
-    use magma_ingest::calibrate::{PAPER_TARGETS, Targets, fit, fitted_header};
-    use magma_ingest::policy::Profile;
+    use magma_collect::calibrate::{PAPER_TARGETS, Targets, fit, fitted_header};
+    use magma_models::policy::Profile;
     let (file, t) = match targets {
         Some(p) => {
             let text = std::fs::read_to_string(p).with_context(|| format!("reading targets {}", p.display()))?;
@@ -93,7 +93,7 @@ fn calibrate_paper(targets: Option<&Path>, only: &[String], out: Option<&Path>) 
 fn calibrate_run(lake: &Path, run: &str, name: Option<String>, out: Option<PathBuf>) -> Result<()> {
     let lake = Lake::open(lake)?;
     let name = name.unwrap_or_else(|| run.to_string());
-    let est = magma_ingest::calibrate::estimate(&lake, run, &name)?;
+    let est = magma_collect::calibrate::estimate(&lake, run, &name)?;
     let path = out.unwrap_or_else(|| PathBuf::from(format!("{name}.toml")));
     std::fs::write(&path, est.profile.to_toml(&est.header())).with_context(|| format!("writing {}", path.display()))?;
     out!("{}", est.summary());

@@ -2,10 +2,10 @@
 //! (one node's state, or every node of a run against its logged hashes).
 
 use anyhow::Result;
-use magma_ingest::Lake;
-use magma_ingest::check::check;
-use magma_ingest::lake_replay::{node_state, verify};
-use magma_ingest::rebuild::rebuild;
+use magma_lake::Lake;
+use magma_lake::check::check;
+use magma_lake::lake_replay::{node_state, verify};
+use magma_lake::rebuild::rebuild;
 use magma_query::remote::{LakeLocation, Need};
 
 use crate::cli::{
@@ -36,7 +36,7 @@ pub fn files(a: LakeFilesArgs) -> Result<()> {
     let (files, location): (_, Locate) = match &a.lake {
         LakeLocation::Local(dir) => {
             let lake = Lake::open(dir)?;
-            let root = magma_ingest::lake::resolve_path(lake.root());
+            let root = magma_lake::lake::resolve_path(lake.root());
             let files = lake.listing(&a.run, a.table.as_deref())?;
             (files, Box::new(move |p| root.join(p).display().to_string()))
         }
@@ -150,7 +150,7 @@ pub fn check_command(a: LakeCheckArgs) -> Result<()> {
     // local copy, which is then checked as a lake.
     let lake = open_lake(&a.lake, Need::All)?;
     if repair {
-        let r = magma_ingest::check::repair(&lake)?;
+        let r = magma_lake::check::repair(&lake)?;
         for p in &r.removed {
             outln!("  repair: removed stray {}", lake.rel(p));
         }

@@ -4,7 +4,7 @@
 use std::path::PathBuf;
 
 use anyhow::Result;
-use magma_ingest::Lake;
+use magma_lake::Lake;
 use magma_query::remote::{LakeLocation, Need, Remote, cache_dir};
 use magma_query::{LakeSession, SessionOptions};
 

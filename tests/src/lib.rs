@@ -77,7 +77,7 @@ pub fn run_events(lake: &Path, run: &str) -> Vec<magma_schemas::events::Event> {
         .filter(|p| p.extension().is_some_and(|e| e == "mcap"))
         .collect();
     files.sort();
-    files.iter().flat_map(|f| magma_ingest::mcap_log::read_all(f).expect("readable MCAP")).map(|(_, e)| e).collect()
+    files.iter().flat_map(|f| magma_lake::mcap_log::read_all(f).expect("readable MCAP")).map(|(_, e)| e).collect()
 }
 
 /// The workspace root (for reading ARCHITECTURE.md, sources, data).

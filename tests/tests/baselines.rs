@@ -123,7 +123,7 @@ fn no_coach_is_best_of_n_with_the_small_policy_whatever_coach_says() {
     assert_eq!(cfg["policy"], "noisy-oracle:small", "{cfg}");
     assert_eq!(cfg["coach"], "none", "{cfg}");
     assert!(cfg.get("coach_params").is_none(), "{cfg}");
-    assert_eq!(cfg["best_of_n"], magma_ingest::baselines::BEST_OF_N, "{cfg}");
+    assert_eq!(cfg["best_of_n"], magma_collect::baselines::BEST_OF_N, "{cfg}");
     let started = evs.iter().find_map(|e| match e {
         Event::RunStarted(r) => Some(r.clone()),
         _ => None,

@@ -8,7 +8,7 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use magma_ingest::baselines::{BEST_OF_N, BEST_OF_N_ATTEMPTS};
+use magma_collect::baselines::{BEST_OF_N, BEST_OF_N_ATTEMPTS};
 use magma_schemas::events::{Event, Origin};
 use magma_tests::{assert_one_line_error, digests, run};
 

@@ -10,9 +10,9 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use magma_ingest::context::{TOOL_OUTPUT_KEEP, fit};
-use magma_ingest::openai::Endpoint;
-use magma_ingest::openai_stub::{Reply, Stub};
+use magma_models::context::{TOOL_OUTPUT_KEEP, fit};
+use magma_models::openai::Endpoint;
+use magma_models::openai_stub::{Reply, Stub};
 use magma_schemas::chat::ChatMessage;
 use magma_schemas::context::{Shortening, shorten_text};
 use magma_schemas::events::{Event, ModelCall, Role};

@@ -62,9 +62,9 @@ fn rewrite_committed(lake: &Path, table: &str, column: &str, edit: impl Fn(&str)
             }
             w.close().unwrap();
             fs::write(&path, &bytes).unwrap();
-            let seg = magma_ingest::lake::segments_of(&bytes, []);
+            let seg = magma_lake::lake::segments_of(&bytes, []);
             f["bytes"] = bytes.len().into();
-            f["blake3"] = magma_ingest::lake::digest(&bytes).into();
+            f["blake3"] = magma_lake::lake::digest(&bytes).into();
             f["segments"] = serde_json::to_value(&seg).unwrap();
             fs::write(&record_path, serde_json::to_vec_pretty(&record).unwrap()).unwrap();
             return rel;

@@ -16,8 +16,8 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, OnceLock};
 use std::time::{Duration, Instant};
 
-use magma_ingest::Lake;
-use magma_ingest::openai_stub::{Reply, Stub};
+use magma_lake::Lake;
+use magma_models::openai_stub::{Reply, Stub};
 use magma_replay::Rng;
 use magma_tests::{Run, assert_one_line_error, digests, run};
 
@@ -288,7 +288,7 @@ fn chaos(name: &str, runs: &[(&str, u64)], kills: usize, seed: u64) {
         for (f, d) in &before {
             assert_eq!(now.get(f), Some(d), "seed {seed} kill {killed}: committed file {f} lost or rewritten");
         }
-        let checked = magma_ingest::check::check(&l).unwrap();
+        let checked = magma_lake::check::check(&l).unwrap();
         assert!(checked.problems.is_empty(), "seed {seed} kill {killed}: {:?}", checked.problems);
         // Where the kills landed, for the record: mid-batch (staged files)
         // or mid-commit (files in place that no commit names yet).

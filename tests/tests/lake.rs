@@ -93,8 +93,8 @@ fn sigkill_then_resume_gives_the_uninterrupted_lake() {
         for (f, d) in &committed_before {
             assert_eq!(now.get(f), Some(d), "seed {seed} kill {kill}: committed file {f} lost or rewritten");
         }
-        let ingest_lake = magma_ingest::Lake::open(&lake).unwrap();
-        let checked = magma_ingest::check::check(&ingest_lake).unwrap();
+        let ingest_lake = magma_lake::Lake::open(&lake).unwrap();
+        let checked = magma_lake::check::check(&ingest_lake).unwrap();
         assert!(checked.problems.is_empty(), "seed {seed} kill {kill}: {:?}", checked.problems);
         committed_before = ingest_lake
             .commits("r")
@@ -132,7 +132,7 @@ fn batch_tasks_sets_the_files_per_run_and_is_part_of_the_run() {
     assert_eq!(r.code, 0, "{r:?}");
     // 48 tasks in batches of 20: 3 batches (20, 20, 8) besides the run's own.
     assert!(r.stdout.contains("48 tasks in 3 batches"), "{}", r.stdout);
-    let ingest_lake = magma_ingest::Lake::open(&lake).unwrap();
+    let ingest_lake = magma_lake::Lake::open(&lake).unwrap();
     let commits = ingest_lake.commits("r").unwrap();
     let batches: Vec<&str> = commits.iter().map(|c| c.batch.as_str()).filter(|b| *b != "run").collect();
     assert_eq!(batches, ["batch-000000", "batch-000001", "batch-000002"]);

@@ -11,7 +11,7 @@ use std::collections::BTreeMap;
 use std::path::Path;
 use std::process::Command;
 
-use magma_ingest::Lake;
+use magma_lake::Lake;
 use magma_tests::{assert_one_line_error, python_or_skip, run, scratch, workspace_root};
 use serde_json::Value;
 

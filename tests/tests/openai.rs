@@ -1,5 +1,5 @@
 //! Real-model plumbing against a scripted OpenAI-compatible server the test
-//! starts on loopback (`magma_ingest::openai_stub`): retries on transport
+//! starts on loopback (`magma_models::openai_stub`): retries on transport
 //! errors, timeouts, 429 and 5xx but not on 400; tool-call, text
 //! `<tool_call>` and garbage replies; the policy, coach and SimUser through
 //! `magma gen`, with every request accounted for in the log, the API key
@@ -16,8 +16,8 @@ use std::path::Path;
 use std::process::Command;
 use std::time::Duration;
 
-use magma_ingest::openai::{Client, Endpoint, Settings, sample_of};
-use magma_ingest::openai_stub::{Reply, Stub, completion};
+use magma_models::openai::{Client, Endpoint, Settings, sample_of};
+use magma_models::openai_stub::{Reply, Stub, completion};
 use magma_schemas::events::{Event, Role};
 use magma_schemas::{Action, FailureClass};
 use magma_tests::{Run, digests, run_events};
@@ -1302,7 +1302,7 @@ fn resume_after_a_sigkill_against_a_pool_gives_the_uninterrupted_lake() {
     let _ = child.wait();
     assert!(commits(&lake) < commits(&want_lake), "killed before the end");
     // The files the commit records name, with their hashes.
-    let committed: BTreeMap<String, String> = magma_ingest::Lake::open(&lake)
+    let committed: BTreeMap<String, String> = magma_lake::Lake::open(&lake)
         .unwrap()
         .commits("r")
         .unwrap_or_default()

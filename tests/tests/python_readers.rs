@@ -11,8 +11,8 @@
 use std::collections::BTreeMap;
 use std::process::Command;
 
-use magma_ingest::Lake;
-use magma_ingest::mcap_log::message_counts;
+use magma_lake::Lake;
+use magma_lake::mcap_log::message_counts;
 use magma_tests::{python_or_skip, run, workspace_root};
 
 const BIN: &str = env!("CARGO_BIN_EXE_magma");
@@ -63,7 +63,7 @@ fn duckdb_pyarrow_polars_and_mcap_read_the_lake() {
     // A batch killed after renaming a file into place, before its commit.
     let killed = dir.join("tables/transitions/run=b/batch-000008.parquet");
     std::fs::copy(dir.join("tables/transitions/run=b/batch-000000.parquet"), &killed).unwrap();
-    let killed_rows = magma_ingest::parquet_out::count_rows(&killed).unwrap();
+    let killed_rows = magma_lake::parquet_out::count_rows(&killed).unwrap();
     let out = Command::new(&python).arg(workspace_root().join("tests/python/read_lake.py")).arg(&dir).output().unwrap();
     assert!(out.status.success(), "read_lake.py failed:\n{}", String::from_utf8_lossy(&out.stderr));
     let got: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();

@@ -82,13 +82,13 @@ fn duckdb_recomputes_subtree_success_and_selection_identically() {
     }
     // The sort orders the session declares hold in these files, in file
     // order: the id column strictly increases within every file.
-    let lake = magma_ingest::Lake::open(&dir).unwrap();
+    let lake = magma_lake::Lake::open(&dir).unwrap();
     for kind in magma_schemas::events::EventKind::ALL {
         let Some(key) = magma_query::session::sort_key(kind) else { continue };
         for run_name in lake.runs().unwrap() {
             for commit in lake.commits(&run_name).unwrap() {
                 for f in commit.files.iter().filter(|f| f.path.starts_with(&format!("tables/{}/", kind.table()))) {
-                    let (_, batches) = magma_ingest::parquet_out::read_table(&lake.abs(&f.path)).unwrap();
+                    let (_, batches) = magma_lake::parquet_out::read_table(&lake.abs(&f.path)).unwrap();
                     let mut prev: Option<i64> = None;
                     for b in &batches {
                         let col = b.column_by_name(key).unwrap();

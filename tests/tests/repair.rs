@@ -156,7 +156,7 @@ fn cleaner_replaces_the_step_where_an_error_became_visible_and_relaunches() {
         e.1 |= r.success;
     }
     for ((task, stage), (n, ok)) in &attempts {
-        assert!(*n <= magma_ingest::repair::CLEANER_ATTEMPTS, "task {task} stage {stage}: {n} attempts");
+        assert!(*n <= magma_collect::repair::CLEANER_ATTEMPTS, "task {task} stage {stage}: {n} attempts");
         if !ok {
             assert!(!attempts.contains_key(&(*task, stage + 1)), "task {task} went on after stage {stage}");
         }

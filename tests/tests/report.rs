@@ -12,7 +12,7 @@ use std::process::{Child, Command, Stdio};
 use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
-use magma_ingest::openai_stub::{Reply, Stub};
+use magma_models::openai_stub::{Reply, Stub};
 use magma_tests::{assert_one_line_error, browser_or_skip, digests, query_json, run, scratch, workspace_root};
 use serde_json::{Value, json};
 
@@ -496,7 +496,7 @@ fn bad_input_gives_a_one_line_error_or_an_honest_empty_report() {
 
     // An empty lake: a report that says there is nothing to show.
     let empty = dir.join("empty-lake");
-    magma_ingest::Lake::create_or_open(&empty).unwrap();
+    magma_lake::Lake::create_or_open(&empty).unwrap();
     let r = run(BIN, &["report", "--lake", empty.to_str().unwrap(), "--out", o]);
     assert_eq!(r.code, 0, "{r:?}");
     assert!(r.stdout.contains("report of 0 runs, 0 tasks"), "{}", r.stdout);
@@ -504,7 +504,7 @@ fn bad_input_gives_a_one_line_error_or_an_honest_empty_report() {
     assert!(overview.contains(r#""runs":[]"#), "{overview}");
 
     // A run with no committed task yet: listed, with nothing under it.
-    let lake = magma_ingest::Lake::create_or_open(&dir.join("no-tasks")).unwrap();
+    let lake = magma_lake::Lake::create_or_open(&dir.join("no-tasks")).unwrap();
     lake.write_run_config("idle", &json!({ "collector": "magma-gen", "seed": 1 })).unwrap();
     let r = run(BIN, &["report", "--lake", dir.join("no-tasks").to_str().unwrap(), "--run", "idle", "--out", o]);
     assert_eq!(r.code, 0, "{r:?}");

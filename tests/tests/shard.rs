@@ -13,8 +13,8 @@ use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use magma_ingest::Lake;
-use magma_ingest::shard::Shard;
+use magma_lake::Lake;
+use magma_lake::shard::Shard;
 use magma_tests::{Run, assert_one_line_error, digests, python_or_skip, scratch, workspace_root};
 
 const BIN: &str = env!("CARGO_BIN_EXE_magma");

@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 
 use magma_tests::workspace_root;
 
-const CRATES: &[&str] = &["schemas", "replay", "ingest", "query", "tests"];
+const CRATES: &[&str] = &["schemas", "replay", "ingest/lake", "ingest/models", "ingest/collect", "query", "tests"];
 
 fn rust_files(dir: &Path, out: &mut Vec<PathBuf>) {
     for e in std::fs::read_dir(dir).unwrap() {
@@ -49,25 +49,76 @@ fn manifest(dir: &str) -> toml::Table {
     toml::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
 }
 
-/// Which workspace crates each crate may depend on: schemas at the bottom,
-/// the CLI at the top.
+/// A workspace package as `cargo metadata` sees it.
+struct Package {
+    name: String,
+    /// Its folder relative to the workspace root (`.` for the CLI).
+    dir: String,
+    /// The workspace packages it depends on, each with the dependency's
+    /// kind: "normal", "dev" or "build".
+    deps: Vec<(String, String)>,
+}
+
+fn workspace_packages() -> Vec<Package> {
+    let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+    let out = std::process::Command::new(cargo)
+        .args(["metadata", "--format-version", "1", "--no-deps", "--offline"])
+        .current_dir(workspace_root())
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "cargo metadata: {}", String::from_utf8_lossy(&out.stderr));
+    let meta: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let root = workspace_root().canonicalize().unwrap();
+    let names: BTreeSet<String> =
+        meta["packages"].as_array().unwrap().iter().map(|p| p["name"].as_str().unwrap().to_string()).collect();
+    let mut packages = Vec::new();
+    for p in meta["packages"].as_array().unwrap() {
+        let manifest = Path::new(p["manifest_path"].as_str().unwrap()).canonicalize().unwrap();
+        let dir = manifest.parent().unwrap().strip_prefix(&root).unwrap().display().to_string();
+        let deps = p["dependencies"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter(|d| names.contains(d["name"].as_str().unwrap()))
+            .map(|d| (d["name"].as_str().unwrap().to_string(), d["kind"].as_str().unwrap_or("normal").to_string()))
+            .collect();
+        let dir = if dir.is_empty() { ".".into() } else { dir };
+        packages.push(Package { name: p["name"].as_str().unwrap().to_string(), dir, deps });
+    }
+    packages
+}
+
+/// Which workspace crates each crate may depend on (normal and dev
+/// dependencies alike), read from `cargo metadata`: schemas at the bottom,
+/// the lake and the models side by side and unaware of each other, the
+/// collectors on both, the SQL on the lake alone, the CLI at the top.
 #[test]
 fn dependencies_point_one_way() {
     let allowed: &[(&str, &[&str])] = &[
-        ("schemas", &[]),
-        ("replay", &["magma-schemas"]),
-        ("ingest", &["magma-schemas", "magma-replay"]),
-        ("query", &["magma-schemas", "magma-replay", "magma-ingest"]),
+        ("magma-schemas", &[]),
+        ("magma-replay", &["magma-schemas"]),
+        ("magma-lake", &["magma-schemas", "magma-replay"]),
+        ("magma-models", &["magma-schemas", "magma-replay"]),
+        ("magma-collect", &["magma-schemas", "magma-replay", "magma-lake", "magma-models"]),
+        ("magma-query", &["magma-schemas", "magma-replay", "magma-lake"]),
         // The test helpers sit at the top, beside the CLI.
-        ("tests", &["magma-schemas", "magma-ingest"]),
+        ("magma-tests", &["magma-schemas", "magma-lake"]),
     ];
-    for (dir, ok) in allowed {
-        let m = manifest(dir);
-        let deps = m.get("dependencies").and_then(|d| d.as_table()).cloned().unwrap_or_default();
-        for name in deps.keys().filter(|n| n.starts_with("magma-")) {
-            assert!(ok.contains(&name.as_str()), "{dir}/ depends on {name}, which points up or sideways");
+    let packages = workspace_packages();
+    let dirs: BTreeSet<&str> = packages.iter().map(|p| p.dir.as_str()).collect();
+    assert_eq!(dirs, CRATES.iter().copied().chain(["."]).collect(), "the workspace's crates are not CRATES");
+    for Package { name, dir, deps } in &packages {
+        if dir == "." {
+            continue; // the CLI, on top of everything
+        }
+        let ok = allowed.iter().find(|(n, _)| n == name).unwrap_or_else(|| panic!("{name}: not in the table")).1;
+        for (dep, kind) in deps {
+            assert!(ok.contains(&dep.as_str()), "{dir}/ depends on {dep} ({kind}), which points up or sideways");
         }
     }
+    // Not vacuous: cargo metadata does list the edges checked.
+    let query = packages.iter().find(|p| p.name == "magma-query").unwrap();
+    assert!(query.deps.iter().any(|(d, _)| d == "magma-lake"), "no workspace dependency of magma-query listed");
 }
 
 /// Every crate takes the workspace's lints (`[workspace.lints]`), so a
@@ -247,9 +298,9 @@ fn the_world_has_no_io_no_clock_no_hash_order() {
 #[test]
 fn recorded_stack_versions_match_the_lock_file() {
     let lock = std::fs::read_to_string(workspace_root().join("Cargo.lock")).unwrap();
-    for (name, version) in magma_ingest::STACK {
+    for (name, version) in magma_lake::STACK {
         let entry = format!("name = \"{name}\"\nversion = \"{version}\"");
-        assert!(lock.contains(&entry), "Cargo.lock does not pin {name} {version}; update magma_ingest::STACK");
+        assert!(lock.contains(&entry), "Cargo.lock does not pin {name} {version}; update magma_lake::STACK");
     }
 }
 

@@ -157,7 +157,7 @@ pub fn write_report(session: &LakeSession, runs: &[String], out: &Path) -> Resul
     for (i, run) in chosen.iter().enumerate() {
         let dir = out.join("data").join(format!("r{i}"));
         std::fs::create_dir_all(&dir).map_err(|e| io(&dir, e))?;
-        let batches = magma_ingest::lake_replay::run_tasks(session.lake(), run)?;
+        let batches = magma_lake::lake_replay::run_tasks(session.lake(), run)?;
         units.extend((0..batches.batches.len()).map(|b| (i, b)));
         store.push(batches);
     }

@@ -9,7 +9,7 @@
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 
-use magma_ingest::lake_replay::{TaskLog, Visit, history_line, state_text_head, state_text_tail, walk};
+use magma_lake::lake_replay::{TaskLog, Visit, history_line, state_text_head, state_text_tail, walk};
 use magma_schemas::Action;
 use magma_schemas::events::{Event, ModelCall, Transition};
 use serde_json::{Value, json};

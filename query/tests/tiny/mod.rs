@@ -5,8 +5,8 @@
 
 use std::path::{Path, PathBuf};
 
-use magma_ingest::Lake;
-use magma_ingest::batch::{BatchWriter, EventSink};
+use magma_lake::Lake;
+use magma_lake::batch::{BatchWriter, EventSink};
 use magma_schemas::events::{
     Candidate, CandidateKind, Event, Intervention, ModelCall, Node, Origin, Role, Rollout, RolloutEdge, RunStarted,
     StageStarted, TaskStarted, Transition, log_time,

@@ -4,7 +4,8 @@
 //! `/v1/models`, or learned from the refusal itself. Every request stays
 //! inside the window; each call logs what it left out; the logged chat with
 //! that shortening applied is byte for byte the chat that was sent; the SFT
-//! export's prompts are the ones sent and `export verify` agrees; the
+//! export's prompts are the ones sent, at shortened states too (each the
+//! message list the server received), and `export verify` agrees; the
 //! requests do not depend on `--concurrency`.
 
 use std::collections::BTreeMap;
@@ -12,7 +13,7 @@ use std::path::{Path, PathBuf};
 
 use magma_ingest::context::{TOOL_OUTPUT_KEEP, fit};
 use magma_ingest::openai::Endpoint;
-use magma_ingest::openai_stub::{Reply, Stub};
+use magma_ingest::openai_stub::{Received, Reply, Stub};
 use magma_schemas::chat::ChatMessage;
 use magma_schemas::context::{Shortening, shorten_text};
 use magma_schemas::events::{Event, ModelCall, Role};
@@ -214,20 +215,32 @@ fn longest_prompt(events: &[Event]) -> usize {
 }
 
 fn export_and_verify(lake: &Path, run: &str) -> Vec<Value> {
-    let l = lake.to_str().unwrap();
+    let (out, rows) = export_rows(lake, run);
+    verify_export(lake, run, &out);
+    rows
+}
+
+/// `export sft` of `run` as JSON lines: the dataset's folder and its rows.
+fn export_rows(lake: &Path, run: &str) -> (PathBuf, Vec<Value>) {
     let out = lake.with_extension(format!("{run}.sft"));
     let _ = std::fs::remove_dir_all(&out);
-    let o = out.to_str().unwrap();
+    let (l, o) = (lake.to_str().unwrap(), out.to_str().unwrap());
     let r = magma(&["export", "sft", "--lake", l, "--run", run, "--out", o, "--format", "jsonl"]);
     assert_eq!(r.code, 0, "{r:?}");
+    let bytes = std::fs::read(out.join("data/train-00000-of-00001.jsonl.zst")).unwrap();
+    let text = String::from_utf8(zstd::decode_all(&bytes[..]).unwrap()).unwrap();
+    (out, text.lines().map(|l| serde_json::from_str(l).unwrap()).collect())
+}
+
+/// `export verify` of the dataset at `out` and `replay verify` of `run`
+/// pass; the dataset is removed.
+fn verify_export(lake: &Path, run: &str, out: &Path) {
+    let (l, o) = (lake.to_str().unwrap(), out.to_str().unwrap());
     let r = magma(&["export", "verify", "--lake", l, "--dataset", o]);
     assert_eq!(r.code, 0, "{r:?}");
     let r = magma(&["replay", "verify", "--lake", l, "--run", run]);
     assert_eq!(r.code, 0, "{r:?}");
-    let bytes = std::fs::read(out.join("data/train-00000-of-00001.jsonl.zst")).unwrap();
-    let text = String::from_utf8(zstd::decode_all(&bytes[..]).unwrap()).unwrap();
-    let _ = std::fs::remove_dir_all(&out);
-    text.lines().map(|l| serde_json::from_str(l).unwrap()).collect()
+    let _ = std::fs::remove_dir_all(out);
 }
 
 #[test]
@@ -294,8 +307,9 @@ fn a_growing_history_is_fitted_to_the_window_and_exported_as_sent() {
         checked += usize::from(!Shortening::of_request(&by_call[&call].request).unwrap().is_empty());
     }
     // Few states of these short tasks are selected, and none deep enough
-    // to be shortened: the rows checked here are whole; `apply` on the
-    // logged shortening is what both the export and the calls above use.
+    // to be shortened, so the rows checked here are whole: rows at
+    // shortened states are checked in
+    // `an_exported_row_at_a_shortened_state_is_the_prompt_the_server_received`.
     eprintln!("{checked} of {} exported rows have a shortened prompt", rows.len());
 
     // The requests are the same whatever the concurrency.
@@ -379,4 +393,81 @@ fn a_bad_window_in_the_spec_is_a_one_line_error() {
     assert_eq!(ep.model, "Qwen/Qwen3-4B");
     assert_eq!(ep.ctx, Some(32768));
     assert_eq!(ep.name(), "openai:http://a:8000/v1,http://b:8000/v1#Qwen/Qwen3-4B?ctx=32768");
+}
+
+/// A plan of one task whose expert trajectory is 14 steps deep, every one
+/// of them on a stage that succeeds (sorting at seed 10: stages of 1, 1
+/// and 12 steps), so every state of a policy that plays it is selected,
+/// the deep ones too.
+const DEEP_PLAN: &str =
+    "name = \"deep\"\n\n[[block]]\nname = \"sorting\"\nscenario = \"sorting\"\ntasks = 1\nsteps_cap = 12\n";
+const DEEP_SEED: &str = "10";
+
+/// The SFT rows of states whose policy request was shortened: each row's
+/// prompt is, message for message, the list the server received for the
+/// state's call, not the whole logged chat; `export verify` agrees.
+#[test]
+fn an_exported_row_at_a_shortened_state_is_the_prompt_the_server_received() {
+    let lake = scratch("deep");
+    let l = lake.to_str().unwrap();
+    let plan = lake.with_extension("plan.toml");
+    std::fs::write(&plan, DEEP_PLAN).unwrap();
+    let p = plan.to_str().unwrap();
+    let collect = |run: &str, more: &[&str]| {
+        let mut args = vec!["gen", "--lake", l, "--run", run, "--plan", p, "--seed", DEEP_SEED];
+        args.extend(more);
+        let r = magma(&args);
+        assert_eq!(r.code, 0, "{r:?}");
+    };
+    collect("expert", &["--collector", "expert"]);
+    let script = expert_script(&run_events(&lake, "expert"));
+
+    let roomy = scripted(1 << 20, 4, Wording::LlamaCpp, script.clone());
+    collect("whole", &["--collector", "rollout", "--policy", &format!("openai:{}#m", roomy.base_url())]);
+    let whole = run_events(&lake, "whole");
+    assert_eq!(every_policy_call_sent_its_logged_shortening(&whole), 0);
+
+    // A window a quarter short of the longest prompt: shortening starts
+    // past the middle of the trajectory, and the deepest state, its older
+    // tool outputs cut and its oldest steps dropped, still fits (at half
+    // the longest, the user turns and the last steps alone do not).
+    let window = longest_prompt(&whole) * 3 / 4 + MAX_TOKENS as usize;
+    let tight = scripted(window, 4, Wording::LlamaCpp, script);
+    collect("tight", &["--collector", "rollout", "--policy", &format!("openai:{}#m?ctx={window}", tight.base_url())]);
+    let events = run_events(&lake, "tight");
+    let shortened_calls = every_policy_call_sent_its_logged_shortening(&events);
+    let received = tight.received();
+    assert!(received.iter().all(|r| tokens(&r.body, 4) + MAX_TOKENS as usize <= window), "every request fits");
+    assert_eq!(calls(&events).len(), calls(&whole).len(), "the shortened run plays the same steps");
+
+    let (out, rows) = export_rows(&lake, "tight");
+    assert_eq!(rows.len(), calls(&whole).len(), "every state of the plan's trajectory is selected");
+    let by_call: BTreeMap<u64, &ModelCall> = calls(&events).into_iter().map(|c| (c.call, c)).collect();
+    let mut shortened = 0;
+    for row in &rows {
+        let call = by_call[&row["prompt_call"].as_u64().expect("every state here has its policy call")];
+        // The one request the server received for this call (the body the
+        // call logged), and the messages in it.
+        let sent: Vec<&Received> = received.iter().filter(|r| r.body == call.request["body"]).collect();
+        assert_eq!(sent.len(), 1, "call {}: the server received its body once", call.call);
+        let sent: Vec<ChatMessage> = serde_json::from_value(sent[0].body["messages"].clone()).unwrap();
+        let prompt: Vec<ChatMessage> = serde_json::from_value(row["prompt"].clone()).unwrap();
+        // Every message, the system message too (the served policy's
+        // prompt renders the chat's rules and tools as they are).
+        assert_eq!(prompt, sent, "call {}: the row's prompt is the message list the server received", call.call);
+        if !Shortening::of_request(&call.request).unwrap().is_empty() {
+            shortened += 1;
+            let logged = chat_of(&events, call);
+            assert_ne!(sent, logged, "call {}: the server got less than the whole chat", call.call);
+        }
+    }
+    eprintln!(
+        "{shortened} of {} exported rows are at a shortened state ({shortened_calls} of {} policy calls shortened)",
+        rows.len(),
+        calls(&events).len()
+    );
+    assert!(shortened > 0, "some exported row is at a shortened state");
+    assert_eq!(shortened, shortened_calls, "every shortened call's state is exported");
+    verify_export(&lake, "tight", &out);
+    let _ = std::fs::remove_file(&plan);
 }

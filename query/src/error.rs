@@ -22,7 +22,7 @@ pub enum Error {
     DataFusion(#[from] DataFusionError),
     #[error("{path}: {message}")]
     Io { path: std::path::PathBuf, message: String },
-    /// A lake's object store cannot be reached or fails (`remote.rs`).
+    /// A lake's object store cannot be reached or fails (`remote/`).
     #[error("{0}")]
     Unavailable(String),
     /// A broken invariant of this program's own: a bug, to be reported.

@@ -7,7 +7,7 @@
 //! recorded, a segment (a column chunk, or the footer with the page
 //! indexes) at a time, each once per session; and nothing is written,
 //! copied, renamed or deleted. Outside the lake it is the local file
-//! system. For a lake on object storage (`remote.rs`) the listing is the
+//! system. For a lake on object storage (`remote/`) the listing is the
 //! same, of the local copy's paths, and the bytes are read from the remote
 //! store under the same checks.
 
@@ -170,7 +170,7 @@ impl SnapshotStore {
     }
 
     /// A store over `root`, the local copy of a remote lake's records
-    /// (`remote.rs`), whose committed files are read from `data` at
+    /// (`remote/`), whose committed files are read from `data` at
     /// `url`'s keys: each (path under `root`, its commit record's entry).
     pub fn remote(
         root: PathBuf,

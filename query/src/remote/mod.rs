@@ -17,7 +17,7 @@
 //! files a command needs are fetched into it, each checked against its
 //! commit record before use and reused while it still is. SQL does not
 //! fetch Parquet: `LakeSession::open_remote` serves the commit records' files
-//! from the store itself through the snapshot store (`snapshot.rs`), which
+//! from the store itself through the snapshot store (`snapshot/`), which
 //! checks every byte read against the records' segment hashes.
 //!
 //! The store is object_store's `AmazonS3`, configured from the usual

@@ -212,7 +212,7 @@ fn put_after_a_failed_grasp_is_a_decision_error() {
     let o = step(&mut ep, &stages, &iface, &put("green"));
     assert!(!o.valid);
     assert_eq!(o.error, Some(FailureClass::GoalFailure));
-    assert_eq!(o.feedback.as_ref().unwrap().code, "empty_gripper");
+    assert_eq!(o.feedback.as_ref().unwrap().code, "nothing_held");
     for a in &paper_store_actions()[1..] {
         step(&mut ep, &stages, &iface, a);
     }

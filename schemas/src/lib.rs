@@ -35,7 +35,14 @@ use serde::{Deserialize, Serialize};
 /// segments (column chunks, footer) that readers check as they read,
 /// written as one JSON line; batches are written in the run's `staging/`
 /// folder, outside every folder a reader lists; the run's `writer.lock`.
-pub const FORMAT_VERSION: u32 = 4;
+/// 5 (2026-12-17): one feedback code for one event across scenarios (the
+/// texts stay each scenario's): a take while the gripper holds something
+/// is `gripper_full` (Sorting's `hand_full`, Laundry's `gripper_occupied`),
+/// a put with nothing held `nothing_held` (Color Sorting's
+/// `empty_gripper`), a put that lands outside its target
+/// `missed_container` (Color Sorting's `missed_box`, Laundry's
+/// `missed_drum`).
+pub const FORMAT_VERSION: u32 = 5;
 
 /// The seven scenarios of the paper's Appendix "Scenario Definitions".
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]

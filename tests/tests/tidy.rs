@@ -193,7 +193,9 @@ fn modules_import_each_other_one_way() {
         let mut files = Vec::new();
         rust_files(&src, &mut files);
         let mut graph: BTreeMap<String, BTreeSet<String>> = BTreeMap::new();
-        for f in files {
+        // A folder's `tests.rs` is its `#[cfg(test)] mod tests`, left out as
+        // a file's inline tests are.
+        for f in files.into_iter().filter(|f| !f.ends_with("tests.rs")) {
             let rel = f.strip_prefix(&src).unwrap();
             let top =
                 rel.components().next().unwrap().as_os_str().to_string_lossy().trim_end_matches(".rs").to_string();

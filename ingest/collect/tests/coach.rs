@@ -86,7 +86,7 @@ fn failed_grasp_then_put(sink: &mut VecSink) -> (Played, Vec<magma_schemas::Tool
         let done = Action::text("Done.");
         let played = play(&mut tr, store, &[get, take, put, done]);
         // Skip stages whose missing-feedback perturbation hides the put's report.
-        if played[2].2.feedback.as_ref().is_none_or(|f| f.code != "empty_gripper") {
+        if played[2].2.feedback.as_ref().is_none_or(|f| f.code != "nothing_held") {
             continue;
         }
         assert_eq!(played[1].2.feedback.as_ref().unwrap().code, "grasp_failed", "seed {seed}");

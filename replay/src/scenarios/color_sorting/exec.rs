@@ -174,7 +174,7 @@ pub(super) fn execute(
             // Judged with the cube still in hand (it counts as remaining).
             let in_order = world.held.as_ref().is_some_and(|h| world.allowed(goal, world.color(&h.name)));
             let Some(held) = world.held.take() else {
-                return Feedback::failed("empty_gripper", "The gripper is empty: nothing was put in the box.");
+                return Feedback::failed("nothing_held", "The gripper is empty: nothing was put in the box.");
             };
             let own = world.color(&held.name).to_string();
             let name = held.name.clone();
@@ -211,10 +211,13 @@ pub(super) fn execute(
                     "slipped",
                     format!("{} slipped from the gripper on the way and fell on the table.", s(&name)),
                 ),
-                (Some(b), false) => Feedback::failed("missed_box", format!("{} bounced into {}.", s(&name), s(b))),
-                (None, false) => {
-                    Feedback::failed("missed_box", format!("{} missed {} and lies on the table.", s(&name), s(&bx)))
+                (Some(b), false) => {
+                    Feedback::failed("missed_container", format!("{} bounced into {}.", s(&name), s(b)))
                 }
+                (None, false) => Feedback::failed(
+                    "missed_container",
+                    format!("{} missed {} and lies on the table.", s(&name), s(&bx)),
+                ),
             }
         }
         other => skills::unknown_tool(other),

@@ -97,7 +97,7 @@ fn put_after_a_failed_grasp_is_invalid_and_the_cube_resettles() {
     assert!(Table::distance([after[0] - before[0], 0.0, after[2] - before[2]]) < 0.01, "{before:?} -> {after:?}");
     assert!(after[1] < CUBE_HALF_M + 0.005, "resettled on the table: {after:?}");
     assert!(!ColorSorting::valid_call(&w, &g, &p, &put("green")));
-    assert_eq!(ColorSorting::execute(&mut w.clone(), &g, &mut p.clone(), &put("green"), &i).code, "empty_gripper");
+    assert_eq!(ColorSorting::execute(&mut w.clone(), &g, &mut p.clone(), &put("green"), &i).code, "nothing_held");
     // Retrying the grasp is the valid recovery, and it succeeds now.
     assert!(ColorSorting::valid_call(&w, &g, &p, &take("green_cube_1")));
     assert_eq!(ColorSorting::execute(&mut w, &g, &mut p, &take("green_cube_1"), &i).code, "ok");

@@ -58,7 +58,7 @@ pub(super) fn execute(
             }
             if let Some(h) = world.held() {
                 return Feedback::failed(
-                    "gripper_occupied",
+                    "gripper_full",
                     format!("The gripper already holds {}; drop it first.", iface.surface(h)),
                 );
             }
@@ -93,7 +93,7 @@ pub(super) fn execute(
                 Feedback::ok(format!("{} dropped into the {}.", iface.surface(&name), iface.surface(DRUM)))
             } else {
                 Feedback::failed(
-                    "missed_drum",
+                    "missed_container",
                     format!("{} fell next to the {}.", iface.surface(&name), iface.surface(DRUM)),
                 )
             }

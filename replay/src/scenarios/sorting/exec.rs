@@ -256,7 +256,7 @@ pub(super) fn take(world: &mut World, perts: &mut PerturbState, name: &str, ifac
     }
     if let Some(h) = &world.holding {
         return Feedback::failed(
-            "hand_full",
+            "gripper_full",
             format!("The gripper already holds {}; nothing was taken.", iface.surface(&h.name)),
         );
     }

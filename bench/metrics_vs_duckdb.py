@@ -8,8 +8,15 @@ from a warm page cache, best of N: `magma metrics` as a process (startup,
 listing, planning and execution), DuckDB in-process (view creation and
 execution, not the Python import).
 
+Peak memory: each engine once more in a child process of its own, under
+`/usr/bin/time -f %M` (maximum resident set size): `magma metrics`, and a
+Python process that imports DuckDB and runs the same views and queries;
+DuckDB's figure is also given less a child that only imports DuckDB and
+connects (the interpreter's own share).
+
 Usage: metrics_vs_duckdb.py MAGMA_BIN LAKE [REPEATS [SQL_DIR]]
-Prints one JSON object: seconds per engine and the ratio magma / duckdb.
+Prints one JSON object: seconds per engine and the ratio magma / duckdb,
+CPU seconds, and peak RSS in MiB.
 SQL_DIR (default: the project's query/sql) holds the view files DuckDB
 runs, e.g. an older revision's (`git show REV:query/sql/NAME.sql`), to
 check that a change of the views did not make them slower for DuckDB.
@@ -54,6 +61,29 @@ def duck_once():
     return time.perf_counter() - t0, out
 
 
+def peak_rss_mib(cmd):
+    """The maximum resident set size of `cmd`, run alone, in MiB."""
+    r = subprocess.run(["/usr/bin/time", "-f", "%M"] + cmd, capture_output=True, text=True)
+    if r.returncode != 0:
+        sys.exit(f"{cmd[0]} failed: {r.stderr}")
+    return int(r.stderr.strip().splitlines()[-1]) / 1024
+
+
+DUCK_CHILD = """
+import os, sys, duckdb
+lake, sql_dir, run = sys.argv[1], sys.argv[2], sys.argv[3] == "1"
+con = duckdb.connect()
+con.execute(f"SET threads = {os.cpu_count()}")
+if run:
+    for t in %r:
+        con.execute(f"CREATE VIEW {t} AS SELECT * FROM read_parquet('{lake}/tables/{t}/*/*.parquet', hive_partitioning = true)")
+    for v in %r:
+        con.execute(f"CREATE VIEW {v} AS " + open(os.path.join(sql_dir, v + ".sql")).read())
+    for q in %r:
+        con.execute(q).fetchall()
+""" % (TABLES, VIEWS, QUERIES)
+
+
 def magma_once():
     c0 = cpu(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
@@ -83,6 +113,9 @@ assert [(x["run"], x["value"]) for x in json.loads(ours)] == theirs, (ours, thei
 transitions = duckdb.connect().execute(
     f"SELECT COUNT(*) FROM read_parquet('{lake}/tables/transitions/*/*.parquet')"
 ).fetchall()[0][0]
+magma_rss = peak_rss_mib([magma, "metrics", "--lake", lake])
+duck_rss = peak_rss_mib([sys.executable, "-c", DUCK_CHILD, lake, sql_dir, "1"])
+duck_base = peak_rss_mib([sys.executable, "-c", DUCK_CHILD, lake, sql_dir, "0"])
 print(json.dumps({
     "transitions": transitions,
     "magma_s": min(magma_times),
@@ -93,4 +126,9 @@ print(json.dumps({
     "magma_cpu_s": min(magma_cpu),
     "duckdb_cpu_s": min(duck_cpu[1:]),
     "cpu_ratio": min(magma_cpu) / min(duck_cpu[1:]),
+    # Peak resident memory, MiB: ours, DuckDB's child process, and that
+    # process less the interpreter with DuckDB imported and connected.
+    "magma_rss_mib": round(magma_rss, 1),
+    "duckdb_rss_mib": round(duck_rss, 1),
+    "duckdb_rss_less_interpreter_mib": round(duck_rss - duck_base, 1),
 }))

@@ -1063,7 +1063,10 @@ fn a_pool_survives_one_endpoint_killed_mid_campaign_and_uses_it_again_once_resta
         a.extend(["--policy".to_string(), spec.to_string()]);
         a
     };
-    let run = |a: &[String]| magma(&a.iter().map(String::as_str).collect::<Vec<_>>());
+    // A long timeout: A may hold a request for seconds (below).
+    let run = |a: &[String]| {
+        magma_env(&a.iter().map(String::as_str).collect::<Vec<_>>(), &[("MAGMA_OPENAI_TIMEOUT_S", "10")])
+    };
     // The reference: one endpoint that never fails.
     let reference = Stub::start(|_, body| by_content(body));
     let r0 = scratch("pool-ref");
@@ -1072,11 +1075,24 @@ fn a_pool_survives_one_endpoint_killed_mid_campaign_and_uses_it_again_once_resta
     let calls = run_events(&r0, "k").iter().filter(|e| matches!(e, Event::ModelCall(_))).count();
     assert!(calls >= 60, "{calls} calls");
     // Two endpoints; B is killed after its 10th request and restarted on
-    // its port once A has answered 20 more.
-    let a = Stub::start(|_, body| by_content(body));
+    // its port once A has answered 20 more. B's backoff grows with its
+    // failures in a row (up to `BACKOFF_MS_MAX`), so on a loaded machine the
+    // campaign could end on A alone before B is tried again: once B is back
+    // and until it has been sent a request, A holds each request up to 4 s
+    // (the campaign cannot end sooner than B's longest backoff).
+    let restarted = std::sync::Arc::new(std::sync::Mutex::new(None::<Stub>));
+    let b_back = restarted.clone();
+    let a = Stub::start(move |_, body| {
+        let held = std::time::Instant::now();
+        while held.elapsed() < Duration::from_secs(4)
+            && b_back.lock().unwrap().as_ref().is_some_and(|b| b.received().is_empty())
+        {
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        by_content(body)
+    });
     let b = Stub::start(|_, body| by_content(body));
     let (b_url, b_port) = (b.base_url(), b.port());
-    let restarted = std::sync::Arc::new(std::sync::Mutex::new(None::<Stub>));
     let lake = scratch("pool");
     let l = lake.to_str().unwrap();
     let spec = format!("openai:{},{}#stub-model", a.base_url(), b_url);

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # `magma metrics` against DuckDB on the same files at three lake sizes
 # (about 1M, 3M and 10M transitions: magma-gen over bench/plans/symbolic.toml
-# with 14,000, 42,000 and 140,000 tasks per block, 256-task batches): wall
+# with 4,800, 14,000 and 48,000 tasks per block, 256-task batches): wall
 # time (best of 3, engines alternated), CPU time and peak RSS, one row per
 # size. The lakes are generated once into the bench cache (bench/run.sh) and
 # kept; a lake of another format is never reused. See ARCHITECTURE.md,
@@ -12,7 +12,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 cache="${HOME:-/root}/.cache/magma-lake/bench"
 sizes=("$@")
-[ ${#sizes[@]} -gt 0 ] || sizes=(14000 42000 140000)
+[ ${#sizes[@]} -gt 0 ] || sizes=(4800 14000 48000)
 for n in "${sizes[@]}"; do
   ROWS=metrics BATCH_TASKS=256 bash bench/run.sh "$n" >&2
   cp "$cache/results/metrics.json" "$cache/scaling-$n.json"

@@ -1,7 +1,8 @@
 """`magma metrics` against DuckDB running the same SQL on the same files.
 
 DuckDB gets the lake's tables as views over `read_parquet(...,
-hive_partitioning = true)`, then the project's own view files
+hive_partitioning = true)` (a table with no file as the empty view `magma
+lake views --lake` prints), then the project's own view files
 (`query/sql/*.sql`, unchanged), then the three queries `magma metrics`
 runs (stage_coverage, budget, proposals). Both sides are timed end to end
 from a warm page cache, best of N: `magma metrics` as a process (startup,
@@ -34,8 +35,8 @@ magma, lake = sys.argv[1], sys.argv[2]
 repeats = int(sys.argv[3]) if len(sys.argv) > 3 else 3
 root = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
 sql_dir = sys.argv[4] if len(sys.argv) > 4 else os.path.join(root, "query", "sql")
-TABLES = ["runs", "tasks", "stages", "nodes", "transitions", "model_calls", "interventions", "rollouts", "rollout_edges"]
-VIEWS = ["subtree_success", "selected", "stage_coverage", "proposals", "budget"]
+TABLES = ["runs", "tasks", "stages", "nodes", "transitions", "model_calls", "interventions", "rollouts", "rollout_edges",
+          "repair_steps"]
 QUERIES = ["SELECT * FROM stage_coverage", "SELECT * FROM budget", "SELECT * FROM proposals"]
 
 
@@ -44,18 +45,36 @@ def cpu(who):
     return r.ru_utime + r.ru_stime
 
 
+def setup_statements():
+    """DuckDB's views of the lake: each table over its Parquet files, a table
+    with no file (a magma-gen run has no `repair_steps`) as the empty view
+    `magma lake views --lake` prints for it, then the project's view files."""
+    printed = json.loads(subprocess.run([magma, "lake", "views", "--lake", lake, "--json"],
+                                        capture_output=True, text=True, check=True).stdout)
+    empty = {v["name"]: v["sql"] for v in printed}
+    out = []
+    for t in TABLES:
+        folder = os.path.join(lake, "tables", t)
+        if os.path.isdir(folder) and any(os.scandir(folder)):
+            out.append(f"CREATE VIEW {t} AS SELECT * FROM read_parquet('{folder}/*/*.parquet', hive_partitioning = true)")
+        else:
+            out.append(empty[t])
+    # The views in the order they build on each other, as printed.
+    for v in (v["name"] for v in printed if v["name"] not in TABLES):
+        out.append(f"CREATE VIEW {v} AS " + open(os.path.join(sql_dir, f"{v}.sql")).read())
+    return out
+
+
+SETUP = setup_statements()
+
+
 def duck_once():
     c0 = cpu(resource.RUSAGE_SELF)
     t0 = time.perf_counter()
     con = duckdb.connect()
     con.execute(f"SET threads = {os.cpu_count()}")
-    for t in TABLES:
-        con.execute(
-            f"CREATE VIEW {t} AS SELECT * FROM read_parquet('{lake}/tables/{t}/*/*.parquet', hive_partitioning = true)"
-        )
-    for v in VIEWS:
-        sql = open(os.path.join(sql_dir, f"{v}.sql")).read()
-        con.execute(f"CREATE VIEW {v} AS {sql}")
+    for stmt in SETUP:
+        con.execute(stmt)
     out = [con.execute(q).fetchall() for q in QUERIES]
     duck_cpu.append(cpu(resource.RUSAGE_SELF) - c0)
     return time.perf_counter() - t0, out
@@ -70,18 +89,16 @@ def peak_rss_mib(cmd):
 
 
 DUCK_CHILD = """
-import os, sys, duckdb
-lake, sql_dir, run = sys.argv[1], sys.argv[2], sys.argv[3] == "1"
+import json, os, sys, duckdb
+setup, queries, run = json.loads(sys.argv[1]), json.loads(sys.argv[2]), sys.argv[3] == "1"
 con = duckdb.connect()
 con.execute(f"SET threads = {os.cpu_count()}")
 if run:
-    for t in %r:
-        con.execute(f"CREATE VIEW {t} AS SELECT * FROM read_parquet('{lake}/tables/{t}/*/*.parquet', hive_partitioning = true)")
-    for v in %r:
-        con.execute(f"CREATE VIEW {v} AS " + open(os.path.join(sql_dir, v + ".sql")).read())
-    for q in %r:
+    for stmt in setup:
+        con.execute(stmt)
+    for q in queries:
         con.execute(q).fetchall()
-""" % (TABLES, VIEWS, QUERIES)
+"""
 
 
 def magma_once():
@@ -114,8 +131,8 @@ transitions = duckdb.connect().execute(
     f"SELECT COUNT(*) FROM read_parquet('{lake}/tables/transitions/*/*.parquet')"
 ).fetchall()[0][0]
 magma_rss = peak_rss_mib([magma, "metrics", "--lake", lake])
-duck_rss = peak_rss_mib([sys.executable, "-c", DUCK_CHILD, lake, sql_dir, "1"])
-duck_base = peak_rss_mib([sys.executable, "-c", DUCK_CHILD, lake, sql_dir, "0"])
+duck_rss = peak_rss_mib([sys.executable, "-c", DUCK_CHILD, json.dumps(SETUP), json.dumps(QUERIES), "1"])
+duck_base = peak_rss_mib([sys.executable, "-c", DUCK_CHILD, json.dumps(SETUP), json.dumps(QUERIES), "0"])
 print(json.dumps({
     "transitions": transitions,
     "magma_s": min(magma_times),

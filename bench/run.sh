@@ -4,8 +4,8 @@
 # the clone), generates the benchmark lakes once into the cache, and runs
 # each comparison on the same files. See BENCHMARKS.md.
 #
-#   bash bench/run.sh [TASKS_PER_BLOCK]     (default 2500: ~180k transitions,
-#                                          about 18 per task; 140000 gives ~10M)
+#   bash bench/run.sh [TASKS_PER_BLOCK]     (default 2500: ~520k transitions,
+#                                          about 52 per task; 48000 gives ~10M)
 #
 # Environment:
 #   MAGMA_BIN=PATH     use this release `magma` binary instead of building one

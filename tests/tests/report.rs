@@ -13,7 +13,7 @@ use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
 use magma_models::openai_stub::{Reply, Stub};
-use magma_tests::{assert_one_line_error, browser_or_skip, digests, query_json, run, scratch, workspace_root};
+use magma_tests::{Run, assert_one_line_error, browser_or_skip, digests, query_json, run, scratch, workspace_root};
 use serde_json::{Value, json};
 
 const BIN: &str = env!("CARGO_BIN_EXE_magma");
@@ -64,24 +64,7 @@ fn fixture() -> &'static Fixture {
         collect(&["--run", "sv", "--collector", "rollout", "--tasks", "3", "--seed", "3", "--policy", &spec]);
         drop(stub);
         let report = dir.join("report");
-        let r = run(
-            BIN,
-            &[
-                "report",
-                "--lake",
-                l,
-                "--run",
-                "mg",
-                "--run",
-                "bn",
-                "--run",
-                "nr",
-                "--run",
-                "sv",
-                "--out",
-                report.to_str().unwrap(),
-            ],
-        );
+        let r = report_of_four_runs(l, &report);
         assert_eq!(r.code, 0, "{r:?}");
         assert!(r.stdout.contains("report of 4 runs, 31 tasks"), "{}", r.stdout);
         Fixture { lake, report }
@@ -437,6 +420,12 @@ fn the_report_references_nothing_outside_its_folder() {
     assert!(refs >= 7, "{refs}");
 }
 
+/// `magma report` of the fixture's four runs into `out`.
+fn report_of_four_runs(lake: &str, out: &Path) -> Run {
+    let out = out.to_str().unwrap();
+    run(BIN, &["report", "--lake", lake, "--run", "mg", "--run", "bn", "--run", "nr", "--run", "sv", "--out", out])
+}
+
 #[test]
 fn a_report_repeats_byte_for_byte_and_replaces_only_an_earlier_report() {
     let f = fixture();
@@ -444,24 +433,7 @@ fn a_report_repeats_byte_for_byte_and_replaces_only_an_earlier_report() {
     let again = scratch("report", "again");
     for _ in 0..2 {
         // The second run replaces the first report in place.
-        let r = run(
-            BIN,
-            &[
-                "report",
-                "--lake",
-                l,
-                "--run",
-                "mg",
-                "--run",
-                "bn",
-                "--run",
-                "nr",
-                "--run",
-                "sv",
-                "--out",
-                again.to_str().unwrap(),
-            ],
-        );
+        let r = report_of_four_runs(l, &again);
         assert_eq!(r.code, 0, "{r:?}");
     }
     assert_eq!(digests(&f.report), digests(&again), "two reports of one lake differ");

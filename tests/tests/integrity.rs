@@ -423,10 +423,16 @@ fn eight_flipped_bytes_in_a_footer_are_refused_by_readers_and_repaired() {
 #[test]
 fn a_deleted_committed_file_fails_query_and_metrics_naming_it_and_is_repaired() {
     let rel = "tables/rollouts/run=g/batch-000000.parquet";
-    check_damage("deleted", rel, |p| std::fs::remove_file(p).unwrap(), &["SELECT COUNT(*) FROM rollouts"]);
-    // (metrics too, on a fresh copy)
-    let lake = copy_of_base("deleted-metrics");
-    std::fs::remove_file(lake.join(rel)).unwrap();
+    let delete = |p: &Path| std::fs::remove_file(p).unwrap();
+    check_damage("deleted", rel, delete, &["SELECT COUNT(*) FROM rollouts"]);
+    metrics_names_the_damaged_file("deleted-metrics", rel, delete);
+}
+
+/// `magma metrics` on a fresh copy of the base lake with `rel` damaged
+/// fails with one line naming the file.
+fn metrics_names_the_damaged_file(name: &str, rel: &str, damage: impl Fn(&Path)) {
+    let lake = copy_of_base(name);
+    damage(&lake.join(rel));
     assert_one_line_error(
         &run(BIN, &["metrics", "--lake", lake.to_str().unwrap()]),
         &lake.join(rel).display().to_string(),
@@ -442,13 +448,7 @@ fn a_truncated_committed_file_fails_query_and_metrics_naming_it_and_is_repaired(
         std::fs::write(p, &bytes[..bytes.len() - 100]).unwrap();
     };
     check_damage("truncated", rel, cut, &["SELECT COUNT(*) FROM transitions"]);
-    let lake = copy_of_base("truncated-metrics");
-    cut(&lake.join(rel));
-    assert_one_line_error(
-        &run(BIN, &["metrics", "--lake", lake.to_str().unwrap()]),
-        &lake.join(rel).display().to_string(),
-    );
-    std::fs::remove_dir_all(&lake).unwrap();
+    metrics_names_the_damaged_file("truncated-metrics", rel, cut);
 }
 
 #[test]

@@ -483,6 +483,13 @@ impl Pool {
                     done: false,
                 };
             }
+            // This waiter cannot go where there is room (its own ghost is
+            // there): the wake-up it may have taken goes to another waiter.
+            if (0..ms.len()).any(|i| {
+                ms[i].held(now) < ms[i].limiter.limit().min(self.cap) && ms[i].out_until.is_none_or(|t| t <= now)
+            }) {
+                self.changed.notify_one();
+            }
             // Wake when a lease returns, or an endpoint comes back, or a
             // ghost expires.
             let back = ms
@@ -505,6 +512,7 @@ impl Pool {
         m.in_flight -= 1;
         let now = Instant::now();
         let before = m.limiter.limit();
+        let was_out = m.out_until.is_some_and(|t| t > now);
         match outcome {
             Some(Outcome::Answered) => {
                 m.failures = 0;
@@ -536,7 +544,15 @@ impl Pool {
         if after != before {
             scheduler().note_limit(&self.urls[lease.index], after);
         }
-        self.changed.notify_all();
+        // One slot freed: one waiter woken (waking all of them, each to find
+        // the slot taken, cost a campaign at 256 in flight half its
+        // throughput); all when the limit grew or the endpoint came back.
+        let back = was_out && lock(&self.members)[lease.index].out_until.is_none();
+        if after > before || back {
+            self.changed.notify_all();
+        } else {
+            self.changed.notify_one();
+        }
     }
 }
 

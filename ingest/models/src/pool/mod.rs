@@ -483,13 +483,6 @@ impl Pool {
                     done: false,
                 };
             }
-            // This waiter cannot go where there is room (its own ghost is
-            // there): the wake-up it may have taken goes to another waiter.
-            if (0..ms.len()).any(|i| {
-                ms[i].held(now) < ms[i].limiter.limit().min(self.cap) && ms[i].out_until.is_none_or(|t| t <= now)
-            }) {
-                self.changed.notify_one();
-            }
             // Wake when a lease returns, or an endpoint comes back, or a
             // ghost expires.
             let back = ms
@@ -540,15 +533,19 @@ impl Pool {
         }
         m.limiter.cap_at(self.cap.min(scheduler().limit()));
         let after = m.limiter.limit();
+        let back = was_out && m.out_until.is_none();
+        // While a ghost lives, a waiter may be barred from the freed slot
+        // (its own ghost is there) when another is not.
+        let haunted = ms.iter().any(|m| !m.ghosts.is_empty());
         drop(ms);
         if after != before {
             scheduler().note_limit(&self.urls[lease.index], after);
         }
-        // One slot freed: one waiter woken (waking all of them, each to find
-        // the slot taken, cost a campaign at 256 in flight half its
-        // throughput); all when the limit grew or the endpoint came back.
-        let back = was_out && lock(&self.members)[lease.index].out_until.is_none();
-        if after > before || back {
+        // One slot freed: one waiter woken, as every waiter can take it
+        // (waking all of them, each to find the slot taken, cost a campaign
+        // at 256 in flight half its throughput); all when the limit grew,
+        // the endpoint came back or a ghost may bar the one woken.
+        if after > before || back || haunted {
             self.changed.notify_all();
         } else {
             self.changed.notify_one();
